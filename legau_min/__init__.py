@@ -1,0 +1,15 @@
+"""legau_min: a readable, CPU-runnable reference for LEGAU-style category-level 6D pose estimation.
+
+Modules, in reading order:
+- geometry:   camera, pose, quaternion, 6D-rotation and Umeyama geometry (GUIDE section 2 conventions)
+- categories: the category registry (symmetry, front, sizes, prompts)
+- shapes:     procedural category meshes in the NOCS frame, and `load_mesh` for your own files
+- render:     a vectorised CPU z-buffer mesh renderer (rgb, depth, mask, NOCS)
+- text:       the shipped category text embeddings
+- data:       samples, the on-disk dataset, `Batch` and its collate
+- splat:      a pure-torch differentiable Gaussian splatter
+- model:      the LEGAU model in one file
+- losses, metrics, train, viz: training, evaluation and plotting
+"""
+
+__version__ = "0.1.0"

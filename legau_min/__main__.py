@@ -1,0 +1,42 @@
+"""Command line: `python -m legau_min COMMAND [options]`; `python -m legau_min COMMAND --help` for each.
+
+Each command lives in the module that owns it; this file only dispatches (imports are lazy, so
+`--help` of one command does not pay for torch start-up of another).
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+COMMANDS = {
+    # name: ("module", "function", "one-line help")
+    "demo": ("legau_min.demo", "main", "the README's main job: predict on a shipped sample and draw it"),
+    "make-data": ("legau_min.data", "make_data_main", "generate a synthetic dataset on disk"),
+    "bench-data": ("legau_min.data", "bench_data_main", "renderer views/s and sample generation samples/s"),
+    "make-samples": ("legau_min.data", "make_samples_main", "regenerate data_samples/ (the committed data)"),
+    "bench-splat": ("legau_min.splat", "bench_main", "Gaussian splatter forward/backward timings and memory"),
+    "bench-model": ("legau_min.model_bench", "main", "model parameters, step times, memory, per-component profile"),
+    "train-encoder": ("legau_min.encoder", "train_main", "pretrain the frozen image encoder and its PCA"),
+    "probe-encoder": ("legau_min.encoder", "probe_main", "linear probe: trained vs random frozen encoder"),
+}
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print("usage: python -m legau_min COMMAND [options]\n\ncommands:")
+        for name, (_, _, doc) in COMMANDS.items():
+            print(f"  {name:<14} {doc}")
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"unknown command {name!r}; known commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        return 2
+    module, func, _ = COMMANDS[name]
+    result = getattr(importlib.import_module(module), func)(rest)
+    return int(result or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

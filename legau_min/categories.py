@@ -1,0 +1,101 @@
+"""The category registry: one entry per object category, in a fixed order (a category id is an index).
+
+Every fact the rest of the project needs about a category lives here: its symmetry label (cutoop's
+names, GUIDE section 2), where its canonical front points, its metric size range and its text prompts.
+The shapes themselves (`make_object`) live in `shapes.py`.
+
+Canonical frame (NOCS, GUIDE section 2): y up, centred at the tight bounding-box centre, bounding-box
+diagonal 1. Fronts, fixed for every non-symmetric category:
+- mug: the handle points toward +x.
+- laptop: the hinge runs along x at the back (-z); the keyboard base lies in the xz plane at the bottom
+  and the open screen rises from the hinge; a user sits on the +z side (front = +z).
+- camera: the lens points toward +z (front = +z) and the shutter button is on top (+y); the body is
+  wider along x than it is tall.
+Symmetric categories (bottle, bowl, can: `y-cone`) have no front; their x axis is arbitrary and every
+metric and loss treats them as symmetric about y. A `y-cone` object is *not* symmetric upside down
+(bottles have a neck, bowls an open top, cans a rim and a tab), which is why they are not `y-cylinder`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Category:
+    name: str  # registry key, e.g. "mug"
+    sym: str  # cutoop symmetry label of a typical instance: "none" or "y-cone"
+    front: str  # where the canonical front points ("+x", "+z"), or "" for y-symmetric categories
+    diag_range: tuple[float, float]  # metric bounding-box diagonal range in metres (sampled uniformly)
+    prompts: tuple[str, ...] = field(default=())  # text prompts; prompts[0] is the paper's single prompt
+
+
+def _prompts(name: str) -> tuple[str, ...]:
+    return (f"a photo of a {name}", f"a {name}", f"a 3D model of a {name}", f"a {name} on a table")
+
+
+CATEGORIES: dict[str, Category] = {
+    c.name: c
+    for c in [
+        Category("bottle", "y-cone", "", (0.18, 0.34), _prompts("bottle")),
+        Category("bowl", "y-cone", "", (0.14, 0.24), _prompts("bowl")),
+        Category("camera", "none", "+z", (0.14, 0.22), _prompts("camera")),
+        Category("can", "y-cone", "", (0.12, 0.19), _prompts("can")),
+        Category("laptop", "none", "+z", (0.36, 0.52), _prompts("laptop")),
+        Category("mug", "none", "+x", (0.12, 0.18), _prompts("mug")),
+    ]
+}
+"""name -> Category, in the fixed order bottle, bowl, camera, can, laptop, mug (NOCS's six)."""
+
+CATEGORY_NAMES: list[str] = list(CATEGORIES)
+
+HELD_OUT_SEED_OFFSET = 1_000_000
+"""Training instances use seeds [0, 1e6); held-out (evaluation) instances use 1e6 + i, so they never overlap."""
+
+
+def get_category(name: str) -> Category:
+    """The registry entry for `name`, or a ValueError that lists the known categories."""
+    if name not in CATEGORIES:
+        raise ValueError(f"unknown category {name!r}; known categories: {', '.join(CATEGORY_NAMES)}")
+    return CATEGORIES[name]
+
+
+def category_id(name: str) -> int:
+    """Index of `name` in the registry (ValueError listing the known names if unknown)."""
+    get_category(name)
+    return CATEGORY_NAMES.index(name)
+
+
+def sample_symmetry(name: str, handle_visible: bool = True) -> str:
+    """Symmetry label of one observed sample: a mug whose handle is hidden is scored as `y-cone` (NOCS)."""
+    cat = get_category(name)
+    if name == "mug" and not handle_visible:
+        return "y-cone"
+    return cat.sym
+
+
+_MEAN_SIZE_CACHE: dict[str, np.ndarray] = {}
+
+
+def mean_size(name: str, n_instances: int = 16) -> np.ndarray:
+    """Mean metric bounding-box size (3,) in metres of a category's training instances.
+
+    Computed (and cached) from the first `n_instances` training shapes at the middle of the diagonal range,
+    so it always agrees with the shapes the generator makes.
+    """
+    key = f"{name}:{n_instances}"
+    if key not in _MEAN_SIZE_CACHE:
+        from .shapes import make_object  # late import: shapes needs trimesh, the registry does not
+
+        cat = get_category(name)
+        diag = float(np.mean(cat.diag_range))
+        ext = np.stack([make_object(name, s).extents for s in range(n_instances)])
+        _MEAN_SIZE_CACHE[key] = ext.mean(0) * diag
+    return _MEAN_SIZE_CACHE[key].copy()
+
+
+def mean_sizes() -> np.ndarray:
+    """(n_categories, 3) mean sizes in registry order, metres."""
+    return np.stack([mean_size(n) for n in CATEGORY_NAMES])
