@@ -15,6 +15,7 @@ COMMANDS = {
     "make-data": ("legau_min.data", "make_data_main", "generate a synthetic dataset on disk"),
     "bench-data": ("legau_min.data", "bench_data_main", "renderer views/s and sample generation samples/s"),
     "make-samples": ("legau_min.data", "make_samples_main", "regenerate data_samples/ (the committed data)"),
+    "make-text": ("legau_min.text", "make_text_main", "re-embed the category vocabulary (needs the [text] extra)"),
     "bench-splat": ("legau_min.splat", "bench_main", "Gaussian splatter forward/backward timings and memory"),
     "bench-model": ("legau_min.model_bench", "main", "model parameters, step times, memory, per-component profile"),
     "train-encoder": ("legau_min.encoder", "train_main", "pretrain the frozen image encoder and its PCA"),

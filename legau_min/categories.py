@@ -32,19 +32,21 @@ class Category:
     prompts: tuple[str, ...] = field(default=())  # text prompts; prompts[0] is the paper's single prompt
 
 
-def _prompts(name: str) -> tuple[str, ...]:
-    return (f"a photo of a {name}", f"a {name}", f"a 3D model of a {name}", f"a {name} on a table")
+def prompts_for(name: str) -> tuple[str, ...]:
+    """The T = 4 prompt variants for an object name (the first is the paper's single prompt)."""
+    a = "an" if name[0] in "aeiou" else "a"
+    return (f"a photo of {a} {name}", f"{a} {name}", f"a 3D model of {a} {name}", f"{a} {name} on a table")
 
 
 CATEGORIES: dict[str, Category] = {
     c.name: c
     for c in [
-        Category("bottle", "y-cone", "", (0.18, 0.34), _prompts("bottle")),
-        Category("bowl", "y-cone", "", (0.14, 0.24), _prompts("bowl")),
-        Category("camera", "none", "+z", (0.14, 0.22), _prompts("camera")),
-        Category("can", "y-cone", "", (0.12, 0.19), _prompts("can")),
-        Category("laptop", "none", "+z", (0.36, 0.52), _prompts("laptop")),
-        Category("mug", "none", "+x", (0.12, 0.18), _prompts("mug")),
+        Category("bottle", "y-cone", "", (0.18, 0.34), prompts_for("bottle")),
+        Category("bowl", "y-cone", "", (0.14, 0.24), prompts_for("bowl")),
+        Category("camera", "none", "+z", (0.14, 0.22), prompts_for("camera")),
+        Category("can", "y-cone", "", (0.12, 0.19), prompts_for("can")),
+        Category("laptop", "none", "+z", (0.36, 0.52), prompts_for("laptop")),
+        Category("mug", "none", "+x", (0.12, 0.18), prompts_for("mug")),
     ]
 }
 """name -> Category, in the fixed order bottle, bowl, camera, can, laptop, mug (NOCS's six)."""
