@@ -1,0 +1,362 @@
+"""The training losses of LEGAU (paper section "Training Objectives"), batched, differentiable, in torch.
+
+In reading order:
+- `nocs_loss`: Smooth-L1 on NOCS, symmetry-aware (the best rotation about y has a closed form).
+- `rotation_loss`, `translation_loss`, `size_loss` (and `pose_losses`): L1 on 6D rotation, t and size.
+- `ssim`: a torch SSIM equal to scikit-image's Wang et al. (2004) settings; `rgb_losses`: L1 + (1 - SSIM).
+- `depth_loss`: masked L1 on rendered depth, canonical units.
+- `feature_loss`: 1 - cosine between rendered and target features on the ground-truth mask, and
+  `features_geometry`, the one place where the feature loss's gradient policy is applied.
+- `LossWeights` and `total_loss`: the paper's weights and their weighted sum.
+
+The losses take tensors, not a model output object: the trainer (which also runs the splatter) calls them.
+References: NOCS (Wang et al. 2019) for the Smooth-L1 NOCS loss and its symmetry handling, Zhou et al. 2019
+for the 6D rotation, GPV-Pose / AG-Pose for supervising only the y column of y-symmetric objects, Wang et
+al. 2004 and scikit-image for SSIM, Feature 3DGS for the feature loss.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+
+from .geometry import matrix_to_rotation_6d
+
+LOSS_SYMMETRIES = ("none", "y-cone")
+"""Symmetry labels the losses understand (the labels a `Batch` carries; see data.py)."""
+
+
+def _check_sym(sym: list[str], batch: int) -> torch.Tensor:
+    """(B,) bool: which samples are `y-cone`; a clear error for a wrong length or an unknown label."""
+    if isinstance(sym, str) or len(sym) != batch:
+        raise ValueError(f"sym must be a list of {batch} labels (one per sample), got {sym!r}")
+    bad = sorted({s for s in sym if s not in LOSS_SYMMETRIES})
+    if bad:
+        raise ValueError(f"the losses support the symmetry labels {LOSS_SYMMETRIES}, got {bad}")
+    return torch.tensor([s == "y-cone" for s in sym], dtype=torch.bool)
+
+
+def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean of x over the True entries of mask (broadcast to x); 0 (zero gradient) if there are none."""
+    m = mask.to(x.dtype).expand_as(x)
+    return (x * m).sum() / m.sum().clamp_min(1.0)
+
+
+# --- NOCS ------------------------------------------------------------------------------------------
+
+
+def best_y_angle(pred_nocs: torch.Tensor, gt_nocs: torch.Tensor, mask: torch.Tensor | None = None):
+    """The angle theta (B,) about the canonical y axis that best aligns the ground truth to the prediction.
+
+    pred_nocs, gt_nocs: (B, N, 3) NOCS in [0, 1];  mask: (B, N) bool of valid points, or None for all.
+    Minimises sum_i |p_i - R_y(theta) g_i|^2 over the centred NOCS p = pred - 0.5, g = gt - 0.5 (the y axis
+    of a y-symmetric object passes through the bounding-box centre, NOCS 0.5). With
+    R_y(theta) g = (c gx + s gz, gy, -s gx + c gz), the objective is const - 2 (c A + s B) with
+        A = sum_i (px gx + pz gz),   B = sum_i (px gz - pz gx),
+    so theta = atan2(B, A): exact, where a search over k angles leaves up to 180/k degrees of error.
+    The angle is a choice of target, so no gradient flows through it.
+    """
+    with torch.no_grad():
+        p = pred_nocs - 0.5
+        g = gt_nocs - 0.5
+        w = torch.ones_like(p[..., 0]) if mask is None else mask.to(p.dtype)
+        A = (w * (p[..., 0] * g[..., 0] + p[..., 2] * g[..., 2])).sum(-1)
+        B = (w * (p[..., 0] * g[..., 2] - p[..., 2] * g[..., 0])).sum(-1)
+        return torch.atan2(B, A)
+
+
+def rotate_nocs_y(nocs: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
+    """Rotate NOCS (B, N, 3) about the canonical y axis (through NOCS 0.5) by theta (B,) radians."""
+    c, s = torch.cos(theta)[:, None], torch.sin(theta)[:, None]
+    x, y, z = (nocs[..., i] - 0.5 for i in range(3))
+    return torch.stack([c * x + s * z, y, -s * x + c * z], -1) + 0.5
+
+
+def nocs_loss(
+    pred_nocs: torch.Tensor,
+    gt_nocs: torch.Tensor,
+    sym: list[str],
+    mask: torch.Tensor | None = None,
+    beta: float = 0.1,
+) -> torch.Tensor:
+    """Smooth-L1 NOCS loss, symmetry-aware: a scalar.
+
+    Supervises the NOCS head: every observed point's coordinate in the canonical frame, which is what the
+    NOCS + Umeyama pose baseline and the local tokens' geometry rest on.
+    pred_nocs, gt_nocs: (B, N, 3) in [0, 1];  sym: B labels ("none" or "y-cone");  mask: (B, N) bool.
+    For a `y-cone` sample every rotation of the ground truth about y is equally correct, so the target is
+    the ground truth rotated by `best_y_angle` (closed form). beta = 0.1 is NOCS's threshold (quadratic
+    below 0.1 NOCS units, linear above): with PyTorch's default beta = 1 the loss would be quadratic over
+    the whole unit cube, i.e. plain L2. Mean over valid points and the 3 coordinates.
+    """
+    if pred_nocs.shape != gt_nocs.shape or pred_nocs.ndim != 3 or pred_nocs.shape[-1] != 3:
+        raise ValueError(
+            f"pred_nocs and gt_nocs must both be (B, N, 3), got {tuple(pred_nocs.shape)} and "
+            f"{tuple(gt_nocs.shape)}"
+        )
+    cone = _check_sym(sym, pred_nocs.shape[0]).to(pred_nocs.device)
+    target = gt_nocs
+    if cone.any():
+        theta = best_y_angle(pred_nocs, gt_nocs, mask)
+        target = torch.where(cone[:, None, None], rotate_nocs_y(gt_nocs, theta), gt_nocs)
+    err = F.smooth_l1_loss(pred_nocs, target, reduction="none", beta=beta)
+    if mask is None:
+        return err.mean()
+    return _masked_mean(err, mask[..., None])
+
+
+# --- pose ------------------------------------------------------------------------------------------
+
+
+def rotation_loss(pred_rot: torch.Tensor, gt_R: torch.Tensor, sym: list[str]) -> torch.Tensor:
+    """L1 on the 6D rotation: a scalar.
+
+    pred_rot: (B, 6) the network's 6D output [x column, y column] (or (B, 3, 3) matrices, whose 6D is taken);
+    gt_R: (B, 3, 3);  sym: B labels. Supervises the rotation head. For a `y-cone` sample only the y column
+    (the last 3 entries) is compared: its x column is arbitrary, and the y-first 6D decoding (GUIDE section 2)
+    makes the y column the symmetry axis exactly. Each sample's loss is the mean over the entries it
+    supervises (6 or 3), so both kinds weigh the same; then the mean over the batch.
+    """
+    if pred_rot.shape[-2:] == (3, 3):
+        pred_rot = matrix_to_rotation_6d(pred_rot)
+    if pred_rot.ndim != 2 or pred_rot.shape[-1] != 6 or gt_R.shape != (pred_rot.shape[0], 3, 3):
+        raise ValueError(
+            f"pred_rot must be (B, 6) or (B, 3, 3) and gt_R (B, 3, 3), got {tuple(pred_rot.shape)} and "
+            f"{tuple(gt_R.shape)}"
+        )
+    cone = _check_sym(sym, pred_rot.shape[0]).to(pred_rot.device)
+    err = (pred_rot - matrix_to_rotation_6d(gt_R)).abs()  # (B, 6)
+    full = err.mean(-1)
+    y_only = err[:, 3:].mean(-1)
+    return torch.where(cone, y_only, full).mean()
+
+
+def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor) -> torch.Tensor:
+    """L1 on translation (B, 3), metres as the paper: mean over entries. Supervises the translation head."""
+    if pred_t.shape != gt_t.shape:
+        raise ValueError(f"pred_t and gt_t shapes differ: {tuple(pred_t.shape)} vs {tuple(gt_t.shape)}")
+    return (pred_t - gt_t).abs().mean()
+
+
+def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor) -> torch.Tensor:
+    """L1 on the bounding-box side lengths (B, 3), metres: mean over entries. Supervises the size head."""
+    if pred_size.shape != gt_size.shape:
+        raise ValueError(
+            f"pred_size and gt_size shapes differ: {tuple(pred_size.shape)} vs {tuple(gt_size.shape)}"
+        )
+    return (pred_size - gt_size).abs().mean()
+
+
+def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym) -> dict[str, torch.Tensor]:
+    """The three pose terms {"rot", "trans", "size"} (scalars); L_pose is their sum (see `total_loss`).
+
+    Translation and size are in metres, as in the paper, so a centimetre error costs 0.01: a trainer that
+    wants those terms to matter more passes them in other units (e.g. divided by the object's scale).
+    """
+    return {
+        "rot": rotation_loss(pred_rot, gt_R, sym),
+        "trans": translation_loss(pred_t, gt_t),
+        "size": size_loss(pred_size, gt_size),
+    }
+
+
+# --- SSIM and the RGB loss -------------------------------------------------------------------------
+
+
+def _gaussian_kernel1d(sigma: float, radius: int, dtype, device) -> torch.Tensor:
+    """scipy.ndimage's 1D Gaussian: exp(-x^2 / (2 sigma^2)) on x = -radius..radius, normalised to sum 1."""
+    x = torch.arange(-radius, radius + 1, dtype=dtype, device=device)
+    k = torch.exp(-0.5 * (x / sigma) ** 2)
+    return k / k.sum()
+
+
+def ssim(
+    x: torch.Tensor,
+    y: torch.Tensor,
+    data_range: float = 1.0,
+    sigma: float = 1.5,
+    K1: float = 0.01,
+    K2: float = 0.03,
+) -> torch.Tensor:
+    """Mean structural similarity of images x, y (..., C, H, W) -> (...,), differentiable.
+
+    Equal to scikit-image's `structural_similarity(a, b, gaussian_weights=True, sigma=1.5,
+    use_sample_covariance=False, data_range=1, channel_axis=-1)` on (H, W, C) arrays (Wang et al. 2004):
+    - local statistics come from a Gaussian window of std sigma truncated at 3.5 sigma (skimage's `truncate`),
+      radius r = int(3.5 sigma + 0.5) = 5, i.e. an 11 x 11 window;
+    - population covariances (no n / (n - 1) factor); C1 = (K1 L)^2, C2 = (K2 L)^2 with L = data_range;
+    - skimage filters with reflect padding and then drops a border of r pixels before averaging, so only
+      the pixels whose window lies inside the image count. A "valid" convolution (no padding) computes
+      exactly those pixels, and no padding mode matters;
+    - the mean is per channel, then over channels.
+    Images must be at least (2r + 1) pixels on each side.
+    """
+    if x.shape != y.shape or x.ndim < 3:
+        raise ValueError(
+            f"ssim needs two images of the same shape (..., C, H, W), got {x.shape} and {y.shape}"
+        )
+    radius = int(3.5 * sigma + 0.5)
+    win = 2 * radius + 1
+    H, W = x.shape[-2:]
+    if H < win or W < win:
+        raise ValueError(f"ssim's Gaussian window is {win} x {win} (sigma {sigma}); images are {H} x {W}")
+    lead = x.shape[:-2]
+    k = _gaussian_kernel1d(sigma, radius, x.dtype, x.device)
+    kh, kw = k.view(1, 1, win, 1), k.view(1, 1, 1, win)
+
+    def blur(a):  # separable valid Gaussian filter of (n, 1, H, W) -> (n, 1, H - 2r, W - 2r)
+        return F.conv2d(F.conv2d(a, kh), kw)
+
+    a = x.reshape(-1, 1, H, W)
+    b = y.reshape(-1, 1, H, W)
+    mu_a, mu_b = blur(a), blur(b)
+    var_a = blur(a * a) - mu_a * mu_a
+    var_b = blur(b * b) - mu_b * mu_b
+    cov = blur(a * b) - mu_a * mu_b
+    C1, C2 = (K1 * data_range) ** 2, (K2 * data_range) ** 2
+    s_map = ((2 * mu_a * mu_b + C1) * (2 * cov + C2)) / ((mu_a**2 + mu_b**2 + C1) * (var_a + var_b + C2))
+    per_channel = s_map.mean((-1, -2, -3)).reshape(lead)  # (..., C)
+    return per_channel.mean(-1)
+
+
+def _check_images(render: torch.Tensor, target: torch.Tensor, name: str) -> None:
+    if render.shape != target.shape or render.ndim != 5:
+        raise ValueError(
+            f"{name}: rendered and target images must both be (B, V, C, h, w), got {tuple(render.shape)} and "
+            f"{tuple(target.shape)}"
+        )
+
+
+def rgb_losses(render_rgb: torch.Tensor, target_rgb: torch.Tensor) -> dict[str, torch.Tensor]:
+    """The photometric terms {"rgb_l1", "rgb_ssim"} (scalars): L1 and 1 - SSIM, over whole views.
+
+    render_rgb, target_rgb: (B, V, 3, h, w) in [0, 1], the splatted canonical Gaussians and the ground-truth
+    render of the same view (background 0 in both). Supervises the Gaussians' colour, and through alpha their
+    opacity and geometry. No mask: the empty background is part of the target, so Gaussians that spill past
+    the silhouette are penalised. The paper writes "L1 + lambda SSIM", which would reward dissimilarity; the
+    working form (3DGS and every successor) is L1 + lambda (1 - SSIM), and `total_loss` adds it that way.
+    """
+    _check_images(render_rgb, target_rgb, "rgb_losses")
+    return {
+        "rgb_l1": (render_rgb - target_rgb).abs().mean(),
+        "rgb_ssim": (1.0 - ssim(render_rgb, target_rgb, data_range=1.0)).mean(),
+    }
+
+
+# --- depth and features ----------------------------------------------------------------------------
+
+
+def depth_loss(render_depth: torch.Tensor, target_depth: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Masked L1 depth loss, canonical units: a scalar.
+
+    render_depth, target_depth: (B, V, 1, h, w) z in the view's camera, canonical units (object diagonal 1);
+    mask: (B, V, 1, h, w) bool, the ground-truth silhouette. Supervises where the Gaussians sit along each
+    ray. Only the silhouette counts: outside it the target depth is undefined (0) and the RGB loss already
+    penalises stray opacity. Mean over the masked pixels of the whole batch (0 if the mask is empty).
+    The trainer should pass expected depth sum(w z) / sum(w) (GUIDE section 3), not the accumulated sum,
+    which is biased toward 0 at soft edges.
+    """
+    _check_images(render_depth, target_depth, "depth_loss")
+    if mask.shape != render_depth.shape:
+        raise ValueError(f"depth_loss: mask must be {tuple(render_depth.shape)}, got {tuple(mask.shape)}")
+    return _masked_mean((render_depth - target_depth).abs(), mask.bool())
+
+
+def feature_loss(
+    render_feat: torch.Tensor, target_feat: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8
+) -> torch.Tensor:
+    """1 - cosine similarity between rendered and target features, on ground-truth-mask pixels: a scalar.
+
+    render_feat, target_feat: (B, V, C_f, h, w), the splatted Gaussian features and the frozen image
+    encoder's PCA-reduced features of the same ground-truth view; mask: (B, V, 1, h, w) bool. Supervises the
+    Gaussians' semantic feature channels. Cosine ignores feature magnitude, which varies with the encoder's
+    normalisation and with how many Gaussians a pixel blends. Mean over masked pixels (0 if none). Whether
+    this loss reaches the Gaussians' opacity and geometry is decided where they are rendered: see
+    `features_geometry` and `LossWeights.feature_grad_to_geometry`.
+    """
+    _check_images(render_feat, target_feat, "feature_loss")
+    if mask.shape != render_feat.shape[:2] + (1,) + render_feat.shape[3:]:
+        raise ValueError(f"feature_loss: mask must be (B, V, 1, h, w), got {tuple(mask.shape)}")
+    cos = F.cosine_similarity(render_feat, target_feat, dim=2, eps=eps)  # (B, V, h, w)
+    return _masked_mean(1.0 - cos, mask[:, :, 0].bool())
+
+
+def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = False) -> tuple[torch.Tensor, ...]:
+    """The Gaussian geometry/opacity tensors to splat the *feature* channels with.
+
+    Pass e.g. (means, quats, scales, opacities); returns them unchanged if grad_to_geometry, else detached.
+    The trainer renders the feature channels with these, and RGB/depth with the originals, so:
+    - grad_to_geometry=False (default): the feature loss trains only the feature channels, as in Feature 3DGS,
+      whose splatting kernel the paper adapts (its backward pass drops the feature gradient to alpha). The
+      target features are a low-resolution PCA of a small frozen CNN: blurry and view-inconsistent at the
+      silhouette, so letting them move opacity and geometry would trade shape for feature agreement.
+    - grad_to_geometry=True: gsplat's behaviour, every channel back-propagates into alpha and geometry (then
+      one splat of [rgb, features] serves both and no second pass is needed).
+    """
+    if grad_to_geometry:
+        return tensors
+    return tuple(t.detach() for t in tensors)
+
+
+# --- the total -------------------------------------------------------------------------------------
+
+
+@dataclass
+class LossWeights:
+    """Weights of the loss terms (paper section "Implementation Details"; GUIDE section 1) and two options.
+
+    total = nocs L_nocs + pose (L_rot + L_trans + L_size) + rgb (L_rgb_l1 + ssim L_rgb_ssim)
+            + depth L_depth + feature L_feature.
+    """
+
+    nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss
+    pose: float = 0.3  # lambda_pose, on L1 rotation (6D) + translation + size
+    rgb: float = 5.0  # lambda_a, on the photometric loss L1 + ssim (1 - SSIM)
+    ssim: float = 1.0  # lambda_ssim, inside the photometric loss, on (1 - SSIM)
+    depth: float = 0.02  # lambda_d, on the masked depth L1 (canonical units)
+    feature: float = 0.3  # lambda_f, on 1 - cosine of the features
+    # --- options (not weights) ---
+    nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
+    feature_grad_to_geometry: bool = (
+        False  # let the feature loss reach opacity/geometry (see features_geometry)
+    )
+
+
+LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature")
+"""The names `total_loss` accepts, as returned by the loss functions above."""
+
+
+def total_loss(
+    terms: dict[str, torch.Tensor], weights: LossWeights | None = None
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Weighted sum of named loss terms -> (total scalar, the terms dict).
+
+    terms: any subset of LOSS_TERMS (a step that renders nothing passes only the NOCS and pose terms; a
+    missing term adds nothing). An unknown name is an error rather than a silently ignored loss. A
+    non-finite term is an error too: it would poison the weights at the next optimiser step.
+    """
+    w = LossWeights() if weights is None else weights
+    unknown = sorted(set(terms) - set(LOSS_TERMS))
+    if unknown:
+        raise ValueError(f"unknown loss terms {unknown}; known terms: {LOSS_TERMS}")
+    if not terms:
+        raise ValueError("total_loss needs at least one term")
+    factor = {
+        "nocs": w.nocs,
+        "rot": w.pose,
+        "trans": w.pose,
+        "size": w.pose,
+        "rgb_l1": w.rgb,
+        "rgb_ssim": w.rgb * w.ssim,
+        "depth": w.depth,
+        "feature": w.feature,
+    }
+    total = None
+    for name, value in terms.items():
+        if not math.isfinite(float(value.detach())):
+            raise FloatingPointError(f"loss term {name!r} is {float(value.detach())}; check its inputs")
+        total = factor[name] * value if total is None else total + factor[name] * value
+    return total, terms

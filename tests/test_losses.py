@@ -1,0 +1,320 @@
+"""Losses against independent definitions: brute-force search, hand (numpy) formulas, scikit-image's SSIM,
+finite differences."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+from skimage.metrics import structural_similarity
+
+from legau_min import losses as L
+from legau_min.geometry import random_rotation, rot_y
+
+torch.set_num_threads(1)
+
+
+def _rand_nocs(g, B=3, N=50):
+    return torch.rand(B, N, 3, generator=g, dtype=torch.float64)
+
+
+def _rot_y_np(nocs, theta):
+    """numpy reference: rotate NOCS about y through 0.5 with geometry.rot_y."""
+    return (nocs - 0.5) @ rot_y(theta).T + 0.5
+
+
+def _smooth_l1_np(d, beta):
+    a = np.abs(d)
+    return np.where(a < beta, 0.5 * a * a / beta, a - 0.5 * beta)
+
+
+# --- NOCS ------------------------------------------------------------------------------------------
+
+
+def test_best_y_angle_matches_dense_brute_force():
+    g = torch.Generator().manual_seed(0)
+    pred, gt = _rand_nocs(g), _rand_nocs(g)
+    theta = L.best_y_angle(pred, gt).numpy()
+    grid = np.linspace(-np.pi, np.pi, 20001)  # 0.018 degree steps
+    Ry = np.stack([rot_y(a) for a in grid])  # geometry's Rodrigues, not the loss's formula
+    for b in range(pred.shape[0]):
+        p, q = pred[b].numpy(), gt[b].numpy()
+        rotated = np.einsum("gij,nj->gni", Ry, q - 0.5) + 0.5  # every grid rotation at once
+        cost = ((p[None] - rotated) ** 2).sum((1, 2))
+        k = int(np.argmin(cost))
+        best_closed = np.sum((p - _rot_y_np(q, theta[b])) ** 2)
+        assert best_closed <= cost[k] + 1e-9  # never worse than the dense search
+        gap = abs((theta[b] - grid[k] + np.pi) % (2 * np.pi) - np.pi)
+        assert gap <= grid[1] - grid[0]
+
+
+def test_best_y_angle_recovers_a_known_rotation_and_respects_mask():
+    g = torch.Generator().manual_seed(1)
+    gt = _rand_nocs(g, B=4)
+    angles = np.array([0.3, -2.0, 3.0, 1.1])
+    pred = torch.from_numpy(np.stack([_rot_y_np(gt[b].numpy(), angles[b]) for b in range(4)]))
+    mask = torch.rand(4, 50, generator=g) > 0.3
+    pred_noisy = pred.clone()
+    pred_noisy[~mask] = torch.rand(int((~mask).sum()), 3, generator=g, dtype=torch.float64)  # junk, masked
+    theta = L.best_y_angle(pred_noisy, gt, mask).numpy()
+    np.testing.assert_allclose(np.angle(np.exp(1j * (theta - angles))), 0, atol=1e-9)
+
+
+def test_nocs_loss_matches_hand_smooth_l1_with_mask():
+    g = torch.Generator().manual_seed(2)
+    pred, gt = _rand_nocs(g), _rand_nocs(g)
+    mask = torch.rand(3, 50, generator=g) > 0.5
+    got = L.nocs_loss(pred, gt, ["none"] * 3, mask=mask, beta=0.1)
+    d = (pred - gt).numpy()
+    m = mask.numpy()
+    want = _smooth_l1_np(d, 0.1)[m].mean()
+    assert float(got) == pytest.approx(want, rel=1e-12)
+    # masked-out points do not matter
+    pred2 = pred.clone()
+    pred2[~mask] = 0.0
+    assert float(L.nocs_loss(pred2, gt, ["none"] * 3, mask=mask)) == pytest.approx(float(got), rel=1e-12)
+    # no mask = every point
+    want_all = _smooth_l1_np(d, 0.1).mean()
+    assert float(L.nocs_loss(pred, gt, ["none"] * 3)) == pytest.approx(want_all, rel=1e-12)
+
+
+def test_nocs_loss_y_cone_is_zero_for_any_spin_and_beats_a_discrete_search():
+    g = torch.Generator().manual_seed(3)
+    gt = _rand_nocs(g, B=2, N=200)
+    spins = [0.4, 2.9]  # neither a multiple of 30 degrees
+    pred = torch.from_numpy(np.stack([_rot_y_np(gt[b].numpy(), spins[b]) for b in range(2)]))
+    assert float(L.nocs_loss(pred, gt, ["y-cone", "y-cone"])) < 1e-20
+    assert float(L.nocs_loss(pred, gt, ["none", "none"])) > 1e-3
+    # the 12-rotation search of earlier prototypes leaves a quantisation error
+    for b in range(2):
+        p, q = pred[b].numpy(), gt[b].numpy()
+        disc = min(_smooth_l1_np(p - _rot_y_np(q, 2 * np.pi * k / 12), 0.1).mean() for k in range(12))
+        assert disc > 1e-4
+    # mixed batch: only the cone sample is rotated
+    mixed = float(L.nocs_loss(pred, gt, ["y-cone", "none"]))
+    want = 0.5 * _smooth_l1_np((pred[1] - gt[1]).numpy(), 0.1).mean()
+    assert mixed == pytest.approx(want, rel=1e-9)
+
+
+def test_nocs_loss_gradients_finite_including_degenerate_cone():
+    pred = torch.full((2, 10, 3), 0.5, dtype=torch.float64, requires_grad=True)  # A = B = 0 for atan2
+    gt = torch.rand(2, 10, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
+    loss = L.nocs_loss(pred, gt, ["y-cone", "none"])
+    loss.backward()
+    assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+
+
+def test_nocs_loss_bad_input():
+    x = torch.rand(2, 5, 3)
+    with pytest.raises(ValueError, match="symmetry labels"):
+        L.nocs_loss(x, x, ["none", "y-cylinder"])
+    with pytest.raises(ValueError, match="one per sample"):
+        L.nocs_loss(x, x, ["none"])
+    with pytest.raises(ValueError, match="one per sample"):
+        L.nocs_loss(x, x, "none")
+    with pytest.raises(ValueError, match=r"\(B, N, 3\)"):
+        L.nocs_loss(x, x[:, :, :2], ["none", "none"])
+
+
+# --- pose ------------------------------------------------------------------------------------------
+
+
+def test_rotation_loss_hand_and_y_cone_uses_y_column_only():
+    rng = np.random.default_rng(5)
+    R = random_rotation(rng, 3)
+    pred6 = rng.normal(size=(3, 6))
+    gt6 = np.concatenate([R[:, :, 0], R[:, :, 1]], -1)  # [x column, y column]
+    got = L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R), ["none", "y-cone", "none"])
+    per = [
+        np.abs(pred6[0] - gt6[0]).mean(),
+        np.abs(pred6[1, 3:] - gt6[1, 3:]).mean(),
+        np.abs(pred6[2] - gt6[2]).mean(),
+    ]
+    assert float(got) == pytest.approx(np.mean(per), rel=1e-12)
+    # a y-cone ground truth spun about its own y axis leaves the loss unchanged; a `none` one does not
+    R_spun = R @ rot_y(1.0)
+    a = L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R_spun), ["y-cone"] * 3)
+    b = L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R), ["y-cone"] * 3)
+    assert float(a) == pytest.approx(float(b), rel=1e-12)
+    c = L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R_spun), ["none"] * 3)
+    assert (
+        abs(float(c) - float(L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R), ["none"] * 3)))
+        > 1e-3
+    )
+    # matrices are accepted and the true rotation costs 0
+    assert float(L.rotation_loss(torch.from_numpy(R), torch.from_numpy(R), ["none"] * 3)) < 1e-15
+
+
+def test_translation_size_and_pose_losses_hand():
+    t_p, t_g = torch.tensor([[0.1, 0.2, 0.3]]), torch.tensor([[0.0, 0.25, 0.5]])
+    assert float(L.translation_loss(t_p, t_g)) == pytest.approx((0.1 + 0.05 + 0.2) / 3)
+    s_p, s_g = (
+        torch.tensor([[0.1, 0.1, 0.1], [0.2, 0.2, 0.2]]),
+        torch.tensor([[0.1, 0.2, 0.1], [0.2, 0.2, 0.5]]),
+    )
+    assert float(L.size_loss(s_p, s_g)) == pytest.approx((0.1 + 0.3) / 6)
+    terms = L.pose_losses(torch.eye(3)[None], t_p, s_p[:1], torch.eye(3)[None], t_g, s_g[:1], ["none"])
+    assert set(terms) == {"rot", "trans", "size"} and float(terms["rot"]) == 0.0
+    with pytest.raises(ValueError, match="shapes differ"):
+        L.translation_loss(t_p, t_g[:, :2])
+
+
+# --- SSIM ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape", [(32, 32), (17, 23), (11, 40)])
+def test_ssim_equals_scikit_image(shape):
+    rng = np.random.default_rng(6)
+    H, W = shape
+    a = rng.random((H, W, 3))
+    b = np.clip(a + 0.2 * rng.normal(size=a.shape), 0, 1)  # correlated, so SSIM is far from 0
+    c = rng.random((H, W, 3))  # independent
+    for x, y in [(a, b), (a, c)]:
+        ref = structural_similarity(
+            x, y, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1, channel_axis=-1
+        )
+        ours64 = L.ssim(torch.from_numpy(x).permute(2, 0, 1), torch.from_numpy(y).permute(2, 0, 1))
+        ours32 = L.ssim(
+            torch.from_numpy(x).permute(2, 0, 1).float(), torch.from_numpy(y).permute(2, 0, 1).float()
+        )
+        assert abs(float(ours64) - ref) < 1e-10
+        assert abs(float(ours32) - ref) < 1e-4
+
+
+def test_ssim_batched_identity_and_bad_input():
+    g = torch.Generator().manual_seed(7)
+    x = torch.rand(2, 3, 3, 16, 16, generator=g, dtype=torch.float64)
+    s = L.ssim(x, x)
+    assert s.shape == (2, 3)
+    np.testing.assert_allclose(s.numpy(), 1.0, atol=1e-12)
+    y = torch.rand(2, 3, 3, 16, 16, generator=g, dtype=torch.float64)
+    s_xy = L.ssim(x, y)
+    for b in range(2):  # batched = one image at a time
+        assert float(s_xy[b, 1]) == pytest.approx(float(L.ssim(x[b, 1], y[b, 1])), rel=1e-12)
+    with pytest.raises(ValueError, match="11 x 11"):
+        L.ssim(torch.rand(3, 8, 8), torch.rand(3, 8, 8))
+    with pytest.raises(ValueError, match="same shape"):
+        L.ssim(torch.rand(3, 16, 16), torch.rand(3, 16, 17))
+
+
+def test_ssim_gradient_matches_finite_differences():
+    g = torch.Generator().manual_seed(8)
+    x = torch.rand(1, 11, 12, generator=g, dtype=torch.float64, requires_grad=True)
+    y = torch.rand(1, 11, 12, generator=g, dtype=torch.float64)
+    assert torch.autograd.gradcheck(lambda a: L.ssim(a, y), (x,))
+    flat = torch.zeros(1, 3, 16, 16, dtype=torch.float64, requires_grad=True)  # constant images: finite grads
+    L.rgb_losses(flat[None], torch.zeros(1, 1, 3, 16, 16, dtype=torch.float64))["rgb_ssim"].backward()
+    assert torch.isfinite(flat.grad).all()
+
+
+def test_rgb_losses_hand():
+    g = torch.Generator().manual_seed(9)
+    r = torch.rand(2, 2, 3, 12, 12, generator=g, dtype=torch.float64)
+    t = torch.rand(2, 2, 3, 12, 12, generator=g, dtype=torch.float64)
+    terms = L.rgb_losses(r, t)
+    assert float(terms["rgb_l1"]) == pytest.approx(np.abs(r.numpy() - t.numpy()).mean(), rel=1e-12)
+    want = np.mean(
+        [
+            1
+            - structural_similarity(
+                r[b, v].permute(1, 2, 0).numpy(),
+                t[b, v].permute(1, 2, 0).numpy(),
+                gaussian_weights=True,
+                sigma=1.5,
+                use_sample_covariance=False,
+                data_range=1,
+                channel_axis=-1,
+            )
+            for b in range(2)
+            for v in range(2)
+        ]
+    )
+    assert float(terms["rgb_ssim"]) == pytest.approx(want, abs=1e-10)
+    with pytest.raises(ValueError, match=r"\(B, V, C, h, w\)"):
+        L.rgb_losses(r[0], t[0])
+
+
+# --- depth and features ----------------------------------------------------------------------------
+
+
+def test_depth_loss_hand_and_mask_respected():
+    g = torch.Generator().manual_seed(10)
+    d_r = torch.rand(2, 3, 1, 8, 8, generator=g, dtype=torch.float64, requires_grad=True)
+    d_t = torch.rand(2, 3, 1, 8, 8, generator=g, dtype=torch.float64)
+    m = torch.rand(2, 3, 1, 8, 8, generator=g) > 0.6
+    got = L.depth_loss(d_r, d_t, m)
+    want = np.abs(d_r.detach().numpy() - d_t.numpy())[m.numpy()].mean()
+    assert float(got.detach()) == pytest.approx(want, rel=1e-12)
+    got.backward()
+    assert (d_r.grad[~m] == 0).all() and (d_r.grad[m] != 0).all()
+    empty = torch.zeros_like(m)
+    assert float(L.depth_loss(d_r, d_t, empty).detach()) == 0.0
+    with pytest.raises(ValueError, match="mask"):
+        L.depth_loss(d_r, d_t, m[:, :, 0])
+
+
+def test_feature_loss_hand_mask_and_finite_gradient():
+    g = torch.Generator().manual_seed(11)
+    f_r = torch.randn(2, 2, 5, 6, 6, generator=g, dtype=torch.float64)
+    f_t = torch.randn(2, 2, 5, 6, 6, generator=g, dtype=torch.float64)
+    m = torch.rand(2, 2, 1, 6, 6, generator=g) > 0.5
+    got = L.feature_loss(f_r, f_t, m)
+    a, b = f_r.numpy(), f_t.numpy()
+    cos = (a * b).sum(2) / (np.linalg.norm(a, axis=2) * np.linalg.norm(b, axis=2))
+    want = (1 - cos)[m[:, :, 0].numpy()].mean()
+    assert float(got) == pytest.approx(want, rel=1e-10)
+    # scale invariance of cosine, and the same features cost 0
+    assert float(L.feature_loss(3.0 * f_r, f_t, m)) == pytest.approx(float(got), rel=1e-10)
+    assert float(L.feature_loss(f_t, f_t, m)) == pytest.approx(0.0, abs=1e-12)
+    zero = torch.zeros_like(f_r, requires_grad=True)  # a pixel no Gaussian covers renders feature 0
+    L.feature_loss(zero, f_t, m).backward()
+    assert torch.isfinite(zero.grad).all()
+
+
+def test_features_geometry_detaches_by_default():
+    means = torch.randn(4, 3, requires_grad=True)
+    opac = torch.rand(4, requires_grad=True)
+    m2, o2 = L.features_geometry(means, opac)
+    assert not m2.requires_grad and not o2.requires_grad
+    m3, o3 = L.features_geometry(means, opac, grad_to_geometry=True)
+    (m3.sum() + o3.sum()).backward()
+    assert means.grad is not None and opac.grad is not None
+    assert L.LossWeights().feature_grad_to_geometry is False
+
+
+# --- the total -------------------------------------------------------------------------------------
+
+
+def test_loss_weights_are_the_papers():
+    w = L.LossWeights()
+    assert (w.nocs, w.pose, w.rgb, w.ssim, w.depth, w.feature) == (2.0, 0.3, 5.0, 1.0, 0.02, 0.3)
+
+
+def test_total_loss_hand_sum_and_errors():
+    vals = {
+        "nocs": 0.1,
+        "rot": 0.2,
+        "trans": 0.3,
+        "size": 0.4,
+        "rgb_l1": 0.5,
+        "rgb_ssim": 0.6,
+        "depth": 0.7,
+        "feature": 0.8,
+    }
+    terms = {k: torch.tensor(v, requires_grad=True) for k, v in vals.items()}
+    w = L.LossWeights(ssim=0.5)
+    total, back = L.total_loss(terms, w)
+    want = 2.0 * 0.1 + 0.3 * (0.2 + 0.3 + 0.4) + 5.0 * (0.5 + 0.5 * 0.6) + 0.02 * 0.7 + 0.3 * 0.8
+    assert float(total.detach()) == pytest.approx(want, rel=1e-6)
+    assert back is terms
+    total.backward()
+    assert float(terms["rgb_ssim"].grad) == pytest.approx(2.5)
+    # a subset is fine (a step without renders)
+    sub, _ = L.total_loss({"nocs": torch.tensor(1.0)})
+    assert float(sub) == pytest.approx(2.0)
+    with pytest.raises(ValueError, match="unknown loss terms"):
+        L.total_loss({"nocs": torch.tensor(1.0), "ssim": torch.tensor(1.0)})
+    with pytest.raises(FloatingPointError, match="rot"):
+        L.total_loss({"rot": torch.tensor(math.nan)})
+    with pytest.raises(ValueError, match="at least one"):
+        L.total_loss({})
