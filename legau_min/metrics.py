@@ -1,0 +1,386 @@
+"""Evaluation metrics as the benchmarks define them (Omni6DPose's cutoop toolkit and NOCS), numpy in and out.
+
+In reading order:
+- symmetry: cutoop's labels and meanings (`SYMMETRIES`), and `snap_rotation`, which replaces a predicted
+  rotation by its symmetric equivalent closest to the ground truth;
+- `rotation_error_deg`, `translation_error_cm`;
+- `iou_3d`: the exact intersection over union of two oriented boxes (a convex polyhedron's volume);
+- `pose_errors`, `pose_metrics` (and `per_class_metrics`, `metrics_from_errors`): accuracies, AUC@IoU and
+  VUS with cutoop's thresholds and grids, per class then averaged over classes (GUIDE section 4);
+- `chamfer_l1`: the shape metric.
+
+Conventions (GUIDE section 2): a pose maps object to camera, x_cam = R x_obj + t; a box is centred at t with
+side lengths `size` along the object axes; a symmetry acts on object coordinates, so R and R @ S (S in the
+label's group) describe the same observed object.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+
+from .geometry import axis_angle_to_matrix, rotation_angle_deg
+
+# --- symmetry --------------------------------------------------------------------------------------
+
+SYMMETRIES: dict[str, str] = {
+    "none": "no symmetry",
+    "any": "every rotation (a sphere)",
+    "cube": "the 24 rotations of a cube",
+    "box": "the half-turns about x, y and z (a box with three different sides)",
+    **{f"{a}-flip": f"a half-turn about {a}" for a in "xyz"},
+    **{f"{a}-square-tube": f"quarter-turns about {a} and half-turns about the other axes" for a in "xyz"},
+    **{f"{a}-square-pyramid": f"quarter-turns about {a}" for a in "xyz"},
+    **{f"{a}-cylinder": f"any rotation about {a}, plus the half-turn that turns {a} upside down" for a in "xyz"},
+    **{f"{a}-cone": f"any rotation about {a} (not upside down)" for a in "xyz"},
+}
+"""cutoop's symmetry labels (cutoop.rotation.STANDARD_SYMMETRY) -> what the label allows."""
+
+_AXES = {"x": np.array([1.0, 0.0, 0.0]), "y": np.array([0.0, 1.0, 0.0]), "z": np.array([0.0, 0.0, 1.0])}
+
+
+def _turn(axis: str, quarters: int) -> np.ndarray:
+    return axis_angle_to_matrix(_AXES[axis], quarters * np.pi / 2)
+
+
+def _box_group() -> list[np.ndarray]:
+    return [np.eye(3)] + [_turn(a, 2) for a in "xyz"]
+
+
+def _cube_group() -> list[np.ndarray]:
+    """The 24 rotations of a cube: products of quarter-turns, deduplicated."""
+    out: list[np.ndarray] = []
+    gens = [_turn(a, k) for a in "xyz" for k in range(4)]
+    for A, B in itertools.product(gens, gens):
+        M = np.round(A @ B)
+        if not any(np.array_equal(M, N) for N in out):
+            out.append(M)
+    return out
+
+
+def symmetry_group(sym: str) -> tuple[list[np.ndarray], str | None]:
+    """(discrete rotations D_k, continuous axis or None) of a label: the group is {D_k R_axis(theta)}.
+
+    "any" returns ([], None) and is handled apart (every rotation is equivalent).
+    For a-cylinder the discrete part is {I, half-turn about an axis perpendicular to a}, as in cutoop
+    (any perpendicular axis gives the same group, since F R_a(theta) F^-1 = R_a(-theta)).
+    """
+    if sym not in SYMMETRIES:
+        raise ValueError(f"unknown symmetry label {sym!r}; cutoop's labels are: {', '.join(SYMMETRIES)}")
+    if sym == "any":
+        return [], None
+    if sym == "none":
+        return [np.eye(3)], None
+    if sym == "cube":
+        return _cube_group(), None
+    if sym == "box":
+        return _box_group(), None
+    axis, kind = sym[0], sym[2:]
+    if kind == "flip":
+        return [np.eye(3), _turn(axis, 2)], None
+    if kind == "square-pyramid":
+        return [_turn(axis, k) for k in range(4)], None
+    if kind == "square-tube":
+        return [q @ h for q in (np.eye(3), _turn(axis, 1)) for h in _box_group()], None
+    if kind == "cone":
+        return [np.eye(3)], axis
+    # cylinder
+    return [np.eye(3), _turn("x" if axis != "x" else "y", 2)], axis
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=np.float64)
+
+
+def _best_spin(M: np.ndarray, axis: str) -> np.ndarray:
+    """Rotations R_axis(theta) (B, 3, 3) maximising trace(M_b R_axis(theta)) for each M (B, 3, 3).
+
+    Rodrigues, R = I + s K + (1 - c) K^2, makes the trace tr(M) + tr(M K^2) + s tr(M K) - c tr(M K^2),
+    maximal at theta = atan2(tr(M K), -tr(M K^2)): exact, where cutoop's calibration searches 100 angles.
+    """
+    K = _skew(_AXES[axis])
+    a1 = np.einsum("bij,ji->b", M, K)
+    a2 = np.einsum("bij,ji->b", M, K @ K)
+    theta = np.arctan2(a1, -a2)
+    s, c = np.sin(theta)[:, None, None], np.cos(theta)[:, None, None]
+    return np.eye(3) + s * K + (1 - c) * (K @ K)
+
+
+def _as_batch(R: np.ndarray, name: str) -> np.ndarray:
+    R = np.asarray(R, dtype=np.float64)
+    if R.shape[-2:] != (3, 3) or R.ndim not in (2, 3):
+        raise ValueError(f"{name} must be (3, 3) or (B, 3, 3) rotation matrices, got shape {R.shape}")
+    return R.reshape(-1, 3, 3)
+
+
+def _sym_list(sym, n: int) -> list[str]:
+    if isinstance(sym, str):
+        sym = [sym] * n
+    sym = list(sym)
+    if len(sym) != n:
+        raise ValueError(f"sym must be one label or a list of {n} labels (one per sample), got {len(sym)}")
+    return sym
+
+
+def snap_rotation(R_pred, R_gt, sym) -> np.ndarray:
+    """The symmetric equivalent R_pred @ S (S in the group of `sym`) closest to R_gt, (B, 3, 3) or (3, 3).
+
+    R_pred, R_gt: (B, 3, 3) or (3, 3);  sym: one label or a list of B labels (`SYMMETRIES`).
+    This is cutoop's `calibrate_rotation` (rot_canonical_sym), with the continuous part solved in closed form.
+    """
+    single = np.ndim(R_pred) == 2
+    Rp, Rg = _as_batch(R_pred, "R_pred"), _as_batch(R_gt, "R_gt")
+    if Rp.shape != Rg.shape:
+        raise ValueError(f"R_pred and R_gt must have the same shape, got {Rp.shape} and {Rg.shape}")
+    labels = _sym_list(sym, len(Rp))
+    out = Rp.copy()
+    for name in set(labels):
+        idx = np.array([i for i, s in enumerate(labels) if s == name])
+        discrete, axis = symmetry_group(name)
+        if name == "any":
+            out[idx] = Rg[idx]
+            continue
+        best_trace = np.full(len(idx), -np.inf)
+        for D in discrete:
+            cand = Rp[idx] @ D
+            if axis is not None:
+                cand = cand @ _best_spin(np.swapaxes(Rg[idx], -1, -2) @ cand, axis)
+            tr = np.einsum("bij,bij->b", Rg[idx], cand)  # trace(Rg^T cand): larger = closer
+            better = tr > best_trace
+            out[idx[better]] = cand[better]
+            best_trace = np.maximum(best_trace, tr)
+    return out[0] if single else out
+
+
+# --- errors ----------------------------------------------------------------------------------------
+
+
+def rotation_error_deg(R_pred, R_gt, sym) -> np.ndarray:
+    """Symmetry-aware geodesic rotation error in degrees: (B,) (or () for single (3, 3) inputs).
+
+    The minimum over the label's group of angle(R_pred S, R_gt); for `y-cone` that is the angle between the
+    two y axes, for `any` it is 0. The arccos argument is clipped to [-1, 1] (GUIDE section 4).
+    """
+    return rotation_angle_deg(snap_rotation(R_pred, R_gt, sym), np.asarray(R_gt, dtype=np.float64))
+
+
+def translation_error_cm(t_pred, t_gt) -> np.ndarray:
+    """Euclidean translation error in centimetres (B,) from translations (B, 3) in metres."""
+    t_pred, t_gt = np.asarray(t_pred, dtype=np.float64), np.asarray(t_gt, dtype=np.float64)
+    if t_pred.shape != t_gt.shape or t_pred.shape[-1] != 3:
+        raise ValueError(f"t_pred and t_gt must both be (B, 3) metres, got {t_pred.shape} and {t_gt.shape}")
+    return 100.0 * np.linalg.norm(t_pred - t_gt, axis=-1)
+
+
+# --- exact 3D IoU ----------------------------------------------------------------------------------
+
+_TRIPLES = np.array(list(itertools.combinations(range(12), 3)))  # (220, 3) plane triples
+
+
+def _box_halfspaces(R: np.ndarray, t: np.ndarray, s: np.ndarray):
+    """The 6 half-spaces n . x <= d of oriented boxes: normals (B, 6, 3), offsets (B, 6)."""
+    axes = np.swapaxes(R, -1, -2)  # rows = the box axes in world coordinates
+    n = np.concatenate([axes, -axes], 1)
+    d = np.einsum("bkj,bj->bk", n, t) + np.concatenate([s, s], 1) / 2
+    return n, d
+
+
+def _convex_volume(n: np.ndarray, d: np.ndarray, verts: np.ndarray, eps: float) -> float:
+    """Volume of the convex polyhedron {x : n x <= d} with vertices `verts` (V, 3) (already feasible).
+
+    Sum over faces of area x (distance from an interior point to the face) / 3: a pyramid per face. A face is
+    the vertices lying on a plane, ordered by angle around their mean. Coincident planes (both boxes share a
+    face) are counted once.
+    """
+    if len(verts) < 4:
+        return 0.0
+    centre = verts.mean(0)
+    vol = 0.0
+    seen: list[tuple[np.ndarray, float]] = []
+    for ni, di in zip(n, d):
+        if any(np.dot(ni, nj) > 1 - 1e-9 and abs(di - dj) < eps for nj, dj in seen):
+            continue
+        seen.append((ni, di))
+        face = verts[np.abs(verts @ ni - di) < 10 * eps]
+        if len(face) < 3:
+            continue
+        c = face.mean(0)
+        u = face[np.argmax(np.linalg.norm(face - c, axis=1))] - c  # an in-plane direction
+        if np.linalg.norm(u) < eps:
+            continue
+        u /= np.linalg.norm(u)
+        w = np.cross(ni, u)
+        rel = face - c
+        order = np.argsort(np.arctan2(rel @ w, rel @ u))
+        p = rel[order]
+        area = 0.5 * abs(np.dot(np.cross(p, np.roll(p, -1, axis=0)).sum(0), ni))
+        vol += area * max(di - float(np.dot(ni, centre)), 0.0) / 3
+    return vol
+
+
+def iou_3d(R1, t1, s1, R2, t2, s2, sym=None) -> np.ndarray:
+    """Exact IoU of oriented boxes (R1, t1, s1) and (R2, t2, s2): (B,) in [0, 1] (or () for one pair).
+
+    R: (B, 3, 3) or (3, 3);  t: (B, 3) centre, metres;  s: (B, 3) side lengths along the box's own axes.
+    sym: None, or a label / list of B labels: box 1 (the prediction) is first snapped to its symmetric
+    equivalent closest to box 2 (the ground truth), as cutoop evaluates.
+    The intersection of two convex boxes is the convex polyhedron bounded by their 12 half-spaces. Its
+    vertices are the feasible intersection points of 3 of the 12 planes (220 triples, solved in one batched
+    linear solve), and its volume is a sum of pyramids over its faces. Coordinates are centred on box 2 and
+    divided by the largest side, so the tolerances are relative.
+    """
+    single = np.ndim(R1) == 2
+    R1, R2 = _as_batch(R1, "R1"), _as_batch(R2, "R2")
+    t1, t2, s1, s2 = (np.asarray(a, dtype=np.float64).reshape(-1, 3) for a in (t1, t2, s1, s2))
+    B = len(R1)
+    if not all(len(a) == B for a in (R2, t1, t2, s1, s2)):
+        raise ValueError(
+            f"iou_3d: all inputs need the same batch size, got R1 {R1.shape}, t1 {t1.shape}, s1 {s1.shape}, "
+            f"R2 {R2.shape}, t2 {t2.shape}, s2 {s2.shape}"
+        )
+    if np.any(s1 <= 0) or np.any(s2 <= 0) or not np.all(np.isfinite(np.concatenate([s1, s2, t1, t2]))):
+        raise ValueError("iou_3d: box sizes must be finite and positive, translations finite")
+    if sym is not None:
+        R1 = snap_rotation(R1, R2, sym)
+    L = np.maximum(s1.max(1), s2.max(1))[:, None]  # (B, 1) length unit
+    n1, d1 = _box_halfspaces(R1, (t1 - t2) / L, s1 / L)
+    n2, d2 = _box_halfspaces(R2, np.zeros_like(t2), s2 / L)
+    n, d = np.concatenate([n1, n2], 1), np.concatenate([d1, d2], 1)  # (B, 12, 3), (B, 12)
+
+    A = n[:, _TRIPLES]  # (B, 220, 3, 3)
+    b = d[:, _TRIPLES]  # (B, 220, 3)
+    ok = np.abs(np.linalg.det(A)) > 1e-9  # parallel planes have no single intersection point
+    A = np.where(ok[..., None, None], A, np.eye(3))
+    x = np.linalg.solve(A, b[..., None])[..., 0]  # (B, 220, 3)
+    eps = 1e-9
+    feasible = ok & np.all(np.einsum("bkj,bvj->bvk", n, x) <= d[:, None, :] + 1e-7, axis=-1)
+
+    vol1, vol2 = np.prod(s1 / L, 1), np.prod(s2 / L, 1)
+    out = np.empty(B)
+    for i in range(B):
+        inter = _convex_volume(n[i], d[i], x[i][feasible[i]], eps=max(eps, 1e-8))
+        inter = min(inter, vol1[i], vol2[i])  # rounding can only overshoot by ~1e-12
+        out[i] = inter / (vol1[i] + vol2[i] - inter)
+    return out[0] if single else out
+
+
+# --- benchmark metrics -----------------------------------------------------------------------------
+
+IOU_THRESHOLDS = {"IoU25": 0.25, "IoU50": 0.50, "IoU75": 0.75}
+"""Accuracy of IoU > t (strict, as cutoop)."""
+IOU_AUC_RANGES = {"AUC@IoU25": (0.25, 1.0, 0.075), "AUC@IoU50": (0.5, 1.0, 0.005), "AUC@IoU75": (0.75, 1.0, 0.0025)}
+"""(lo, hi, step): the mean of [IoU > t] over the midpoints t of the steps in [lo, hi]."""
+POSE_THRESHOLDS = {"5deg2cm": (5, 2), "5deg5cm": (5, 5), "10deg2cm": (10, 2), "10deg5cm": (10, 5)}
+"""(degrees, cm): accuracy of [rot < deg and trans < cm] (strict, as cutoop)."""
+VUS_GRID = 100
+"""VUS@a deg b cm: the mean of [rot < x and trans < y] over a 100 x 100 grid of midpoints of [0, a] x [0, b]."""
+
+METRIC_KEYS = (
+    list(IOU_THRESHOLDS) + list(IOU_AUC_RANGES) + list(POSE_THRESHOLDS) + [f"VUS@{k}" for k in POSE_THRESHOLDS]
+)
+"""The keys of `pose_metrics`, in the paper's table order."""
+
+
+def _midpoints(lo: float, hi: float, step: float) -> np.ndarray:
+    k = int(round((hi - lo) / step))
+    return lo + (np.arange(k) + 0.5) * step
+
+
+def _class_metrics(iou: np.ndarray, deg: np.ndarray, cm: np.ndarray) -> dict[str, float]:
+    """The METRIC_KEYS of one class, from its samples' errors (n,)."""
+    out: dict[str, float] = {}
+    for key, t in IOU_THRESHOLDS.items():
+        out[key] = float(np.mean(iou > t))
+    for key, r in IOU_AUC_RANGES.items():
+        ts = _midpoints(*r)
+        out[key] = float(np.mean(iou[:, None] > ts[None, :]))
+    for key, (a, b) in POSE_THRESHOLDS.items():
+        out[key] = float(np.mean((deg < a) & (cm < b)))
+    for key, (a, b) in POSE_THRESHOLDS.items():
+        # [deg < x][cm < y] is a product, so its grid mean is the product of the two 1D fractions per sample
+        fx = np.mean(deg[:, None] < _midpoints(0, a, a / VUS_GRID)[None, :], axis=1)
+        fy = np.mean(cm[:, None] < _midpoints(0, b, b / VUS_GRID)[None, :], axis=1)
+        out[f"VUS@{key}"] = float(np.mean(fx * fy))
+    return out
+
+
+def per_class_metrics(iou, rot_deg, trans_cm, classes) -> dict:
+    """{class: {METRIC_KEYS: fraction}} from per-sample errors (B,) and class labels (B,) (str or int)."""
+    iou, deg, cm = (np.asarray(a, dtype=np.float64).reshape(-1) for a in (iou, rot_deg, trans_cm))
+    classes = np.asarray(classes)
+    if not (len(iou) == len(deg) == len(cm) == len(classes)):
+        raise ValueError(
+            f"iou, rot_deg, trans_cm and classes need one entry per sample, got lengths "
+            f"{len(iou)}, {len(deg)}, {len(cm)}, {len(classes)}"
+        )
+    if len(iou) == 0:
+        raise ValueError("no samples to evaluate")
+    if np.isnan(np.concatenate([iou, deg, cm])).any():
+        raise ValueError("errors contain NaN; a NaN would count as a failure at every threshold, fix its source")
+    return {
+        c.item() if hasattr(c, "item") else c: _class_metrics(iou[classes == c], deg[classes == c], cm[classes == c])
+        for c in np.unique(classes)
+    }
+
+
+def metrics_from_errors(iou, rot_deg, trans_cm, classes) -> dict[str, float]:
+    """The METRIC_KEYS, computed per class and then averaged over the classes (each class weighs the same)."""
+    per = per_class_metrics(iou, rot_deg, trans_cm, classes)
+    return {k: float(np.mean([m[k] for m in per.values()])) for k in METRIC_KEYS}
+
+
+def pose_errors(pred_R, pred_t, pred_size, gt_R, gt_t, gt_size, sym) -> dict[str, np.ndarray]:
+    """Per-sample {"iou", "rot_deg", "trans_cm"} (B,): exact IoU after symmetric snapping, symmetry-aware
+    rotation error, translation error. Rotations (B, 3, 3), translations and sizes (B, 3) metres."""
+    return {
+        "iou": np.atleast_1d(iou_3d(pred_R, pred_t, pred_size, gt_R, gt_t, gt_size, sym=sym)),
+        "rot_deg": np.atleast_1d(rotation_error_deg(pred_R, gt_R, sym)),
+        "trans_cm": np.atleast_1d(translation_error_cm(pred_t, gt_t)),
+    }
+
+
+def pose_metrics(pred_R, pred_t, pred_size, gt_R, gt_t, gt_size, sym, classes) -> dict[str, float]:
+    """Omni6DPose-style pose metrics: {METRIC_KEYS: fraction in [0, 1]}, per class then averaged.
+
+    pred_R, gt_R: (B, 3, 3);  pred_t, gt_t: (B, 3) metres;  pred_size, gt_size: (B, 3) metres;
+    sym: B cutoop labels;  classes: B class labels. Keys: IoU25/50/75 (IoU > t), AUC@IoU25/50/75,
+    5deg2cm, 5deg5cm, 10deg2cm, 10deg5cm (deg < a and cm < b), VUS@ the same four (GUIDE section 4).
+    """
+    e = pose_errors(pred_R, pred_t, pred_size, gt_R, gt_t, gt_size, sym)
+    return metrics_from_errors(e["iou"], e["rot_deg"], e["trans_cm"], classes)
+
+
+# --- shape -----------------------------------------------------------------------------------------
+
+
+def chamfer_l1(a, b, chunk: int = 512) -> np.ndarray:
+    """Chamfer-L1 between point sets: (mean_a min_b |a - b| + mean_b min_a |b - a|) / 2.
+
+    a: (N, 3) or (B, N, 3);  b: (M, 3) or (B, M, 3). "L1" as in Occupancy Networks: the Euclidean distance,
+    not squared. Returns a float array () or (B,). Distances are computed in chunks of `chunk` points, so
+    memory stays O(chunk x M).
+    """
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    single = a.ndim == 2
+    if single:
+        a, b = a[None], b[None]
+    if a.ndim != 3 or b.ndim != 3 or a.shape[-1] != 3 or b.shape[-1] != 3 or len(a) != len(b):
+        raise ValueError(
+            f"chamfer_l1 needs point sets (N, 3) and (M, 3), or (B, N, 3) and (B, M, 3); got {a.shape}, {b.shape}"
+        )
+    if a.shape[1] == 0 or b.shape[1] == 0:
+        raise ValueError(f"chamfer_l1 needs non-empty point sets, got {a.shape[1]} and {b.shape[1]} points")
+
+    def one_way(p, q):  # (B,): mean over p of the distance to the nearest q
+        near = np.concatenate(
+            [
+                np.linalg.norm(p[:, i : i + chunk, None] - q[:, None], axis=-1).min(-1)
+                for i in range(0, p.shape[1], chunk)
+            ],
+            axis=1,
+        )
+        return near.mean(1)
+
+    out = 0.5 * (one_way(a, b) + one_way(b, a))
+    return out[0] if single else out
