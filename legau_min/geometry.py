@@ -115,7 +115,7 @@ def look_at(eye, target=(0.0, 0.0, 0.0), up=(0.0, 1.0, 0.0)) -> np.ndarray:
     eye, target, up = (np.asarray(a, dtype=np.float64) for a in (eye, target, up))
     z = target - eye
     z /= np.linalg.norm(z)
-    x = np.cross(z, -up)  # OpenCV: x right = forward x down, with down = -up
+    x = np.cross(z, up)  # OpenCV: x = y cross z with y (down) = -up, i.e. x = z cross up
     if np.linalg.norm(x) < 1e-8:  # looking straight along up: pick any perpendicular
         x = np.cross(z, np.array([1.0, 0.0, 0.0]) if abs(z[0]) < 0.9 else np.array([0.0, 0.0, 1.0]))
     x /= np.linalg.norm(x)
@@ -259,9 +259,7 @@ def rotation_6d_to_matrix(x, y_first=False):
     than NaN (a network output is never exactly degenerate).
     """
     if x.shape[-1] != 6:
-        raise ValueError(
-            f"6D rotations must have a last dimension of 6 ([x column, y column]), got {tuple(x.shape)}"
-        )
+        raise ValueError(f"6D rotations must have a last dimension of 6 ([x column, y column]), got {tuple(x.shape)}")
     a1, a2 = x[..., :3], x[..., 3:]
     lib = _lib(x)
 
@@ -383,9 +381,7 @@ def umeyama(src, dst, weights=None):
         if lib is np
         else torch.linalg.svdvals((xs * w[..., None]).transpose(-1, -2) @ xs).detach()
     )
-    tiny = 1e3 * (
-        np.finfo(np.float64).eps if src.dtype in (np.float64, torch.float64) else np.finfo(np.float32).eps
-    )
+    tiny = 1e3 * (np.finfo(np.float64).eps if src.dtype in (np.float64, torch.float64) else np.finfo(np.float32).eps)
     if bool((var_s <= 0).any()) or bool((sv[..., 1] <= tiny * sv[..., 0]).any()):
         raise ValueError(
             "src points are (almost) all equal or collinear: the rotation about their line is undetermined; "
@@ -423,11 +419,7 @@ def ransac_umeyama(
     was_torch = isinstance(src, torch.Tensor)
     like = src if was_torch else None
     src = src.detach().cpu().double().numpy() if was_torch else np.asarray(src, dtype=np.float64)
-    dst = (
-        dst.detach().cpu().double().numpy()
-        if isinstance(dst, torch.Tensor)
-        else np.asarray(dst, dtype=np.float64)
-    )
+    dst = dst.detach().cpu().double().numpy() if isinstance(dst, torch.Tensor) else np.asarray(dst, dtype=np.float64)
     if src.ndim != 2:
         raise ValueError(f"ransac_umeyama takes one point set src (N, 3) at a time, got {src.shape}")
     _check_pairs(src, dst, None, min_points=max(3, sample))

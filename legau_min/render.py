@@ -72,13 +72,16 @@ def render_mesh(
     light_dir=DEFAULT_LIGHT,
     cull_backfaces: bool = True,
     near: float = 1e-6,
+    scale: float = 1.0,
     nocs_diag: float | None = None,
 ) -> dict:
     """Render `mesh` (object frame, centred, any scale) at pose (R, t) through K into a width x height image.
 
     mesh: a trimesh.Trimesh (vertices (V, 3), faces (F, 3)); its visual's face or vertex colours are the albedo.
     R: (3, 3), t: (3,) with x_cam = R x_obj + t, in the mesh's units.  K: (3, 3) pixels.
-    nocs_diag: the diagonal that normalises NOCS (default: the mesh's bounding-box diagonal).
+    scale: the vertices are multiplied by `scale` before the pose (a metric instance of a canonical shape:
+      x_cam = R (scale x) + t); NOCS stays that of the unscaled shape.
+    nocs_diag: the diagonal that normalises NOCS (default: the unscaled mesh's bounding-box diagonal).
     Returns a dict of numpy arrays:
       rgb (H, W, 3) float32 in [0, 1] (0 where empty), depth (H, W) float32 z in the mesh's units (0 where
       empty), mask (H, W) bool, nocs (H, W, 3) float32 = x_obj / diag + 0.5 (0 where empty), face (H, W)
@@ -108,8 +111,11 @@ def render_mesh(
         "face": np.full((H, W), -1, np.int64),
     }
 
+    if not (np.isfinite(scale) and scale > 0):
+        raise ValueError(f"scale must be a positive finite number, got {scale!r}")
+
     # 1. Vertices to the camera and the image.
-    Xc = V @ R.T + t
+    Xc = V @ (scale * R).T + t
     z = Xc[:, 2]
     zs = np.where(z > near, z, 1.0)  # placeholder for vertices behind `near`; their faces are dropped below
     u = K[0, 0] * Xc[:, 0] / zs + K[0, 1] * Xc[:, 1] / zs + K[0, 2]
@@ -209,7 +215,7 @@ def render_mesh(
         if light == "camera":
             light_obj = R.T @ light_obj  # a camera-fixed light, expressed in the object frame
         if not cull_backfaces:  # an open mesh may show a back face: light its visible side
-            facing = np.einsum("ij,ij->i", n_obj @ R.T, (X_obj @ R.T + t)) > 0
+            facing = np.einsum("ij,ij->i", n_obj @ R.T, (scale * X_obj) @ R.T + t) > 0
             n_obj[facing] *= -1
         colour = colour * (AMBIENT + (1 - AMBIENT) * np.clip(n_obj @ light_obj, 0, None))[:, None]
 
