@@ -62,9 +62,9 @@ def plot_points(points, colours=None, values=None, ax=None, s: float = 2.0, elev
     c = np.clip(to_image(colours), 0, 1) if colours is not None else values
     ax.scatter(p[:, 0], p[:, 1], p[:, 2], c=c, s=s, cmap=None if colours is not None else "viridis", depthshade=False)
     ax.view_init(elev=elev, azim=azim)
-    ax.set_xlabel("x")
-    ax.set_ylabel("y")
-    ax.set_zlabel("z")
+    ax.set_xticks([])
+    ax.set_yticks([])
+    ax.set_zticks([])
     ax.set_box_aspect(np.ptp(p, 0) + 1e-9)
     if title:
         ax.set_title(title, fontsize=8)
