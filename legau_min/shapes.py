@@ -39,7 +39,8 @@ The families (sizes are relative, before the final NOCS normalisation; "p" is th
 - mug (front +x): a closed thick-walled lathe (height, radius, taper, belly, wall thickness), a handle
   toward +x swept along a superellipse arc (exponent 2 = C-shaped ... 5 = D-shaped, width, reach and
   elliptical cross-section vary). Part "handle" is what the data generator uses to decide handle
-  visibility. Colours: outside, a different inside, optional stripe, handle (same or accent colour).
+  visibility. Colours: an unglazed foot, outside, a different inside, optional stripe, handle (same or
+  accent colour); no logo, so a mug whose handle is hidden stays as ambiguous as a real one.
 
 `load_mesh(path, category, up="z", front="y")` reads any mesh trimesh can (obj, stl, ply, glb, ...; the
 geometries of a scene are merged with their transforms), rotates the file's `up` axis to +y and its
@@ -420,15 +421,15 @@ def _can(rng: np.random.Generator):
     R = 1.0
     H = rng.uniform(1.6, 4.0)  # height / diameter 0.8 ... 2.0
     neck_r = rng.uniform(0.78, 0.9) * R  # the top is necked in
-    neck_h = rng.uniform(0.1, 0.25)
+    neck_h = rng.uniform(0.18, 0.32)
     rim_h = rng.uniform(0.03, 0.06)  # the rim bead stands above the lid by this
     recess = rng.uniform(0.06, 0.12)  # the lid sits this far below the rim top
     dome = rng.uniform(0.08, 0.2)  # the bottom is pushed up in the middle
     foot_r = rng.uniform(0.7, 0.82) * R
 
-    prof = [(0.0, dome), (0.55 * foot_r, dome * 0.6), (foot_r, 0.0), (foot_r + 0.06, 0.0), (R, 0.14)]
+    prof = [(0.0, dome), (0.55 * foot_r, dome * 0.6), (foot_r, 0.0), (foot_r + 0.06, 0.0), (R, 0.1)]
     i_body = len(prof) - 1
-    label_lo, label_hi = 0.14 + (H - 0.14 - neck_h) * np.array(sorted(rng.uniform(0.05, 0.95, 2)))
+    label_lo, label_hi = 0.1 + (H - 0.1 - neck_h) * np.array(sorted(rng.uniform(0.05, 0.95, 2)))
     if label_hi - label_lo < 0.25:
         label_lo, label_hi = 0.2, H - neck_h - 0.05
     prof += [(R, label_lo), (R, label_hi), (R, H - neck_h)]
@@ -545,9 +546,12 @@ def _mug(rng: np.random.Generator):
     inside = _distinct(rng, outside)
     has_stripe = rng.uniform() < 0.4
     stripe = _distinct(rng, outside, 60)
-    edges = [(0, outside), (i_inside, inside)]
+    clay = _rgb(rng.uniform(0.05, 0.12), rng.uniform(0.15, 0.4), rng.uniform(0.55, 0.8))  # unglazed foot
+    if np.linalg.norm(clay[:3].astype(float) - outside[:3]) < 40:
+        clay = _distinct(rng, outside, 60)
+    edges = [(0, clay), (2, outside), (i_inside, inside)]  # edges 0, 1: the underside and its chamfer
     if has_stripe:
-        edges = [(0, outside), (3, stripe), (4, outside), (i_inside, inside)]
+        edges = [(0, clay), (2, outside), (3, stripe), (4, outside), (i_inside, inside)]
     colors = _bands(edges, len(prof) - 1)
     parts = [_lathe_part("body", prof, lambda s: colors[s])]
 
