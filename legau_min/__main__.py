@@ -20,6 +20,7 @@ COMMANDS = {
     "bench-model": ("legau_min.model_bench", "main", "model parameters, step times, memory, per-component profile"),
     "train-encoder": ("legau_min.encoder", "train_main", "pretrain the frozen image encoder and its PCA"),
     "probe-encoder": ("legau_min.encoder", "probe_main", "linear probe: trained vs random frozen encoder"),
+    "bench-shapes": ("legau_min.shapes", "bench_main", "make_object time and face counts per category"),
 }
 
 
