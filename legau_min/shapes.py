@@ -283,10 +283,11 @@ def _bottle(rng: np.random.Generator):
 
     glass = _rgb(rng.choice([0.1, 0.3, 0.55, 0.6, 0.0]), rng.uniform(0.2, 0.8), rng.uniform(0.35, 0.9))
     label = _distinct(rng, glass)
-    label2 = _distinct(rng, label, 60) if rng.uniform() < 0.4 else label
-    inside = (glass.astype(int) * 0.4).astype(np.uint8)
+    two_tone = rng.uniform() < 0.4  # the label's upper half in a second colour
+    label2 = _distinct(rng, label, 60) if two_tone else label
+    inside = (glass.astype(int) * 0.4).astype(np.uint8)  # the mouth, seen into the dark neck
     inside[3] = 255
-    mid = (i_label + i_label_end) // 2 if label2 is not label else i_label_end
+    mid = (i_label + i_label_end) // 2 if two_tone else i_label_end
     colors = _bands(
         [(0, glass), (i_label, label), (mid, label2), (i_label_end, glass), (i_mouth, inside)], len(prof) - 1
     )
@@ -304,7 +305,7 @@ def _bottle(rng: np.random.Generator):
         parts.append(_lathe_part("cap", cp, lambda s: cap_color, n_seg=24))
     params = dict(
         body_h=body_h, shoulder_h=shoulder_h, shoulder_e=shoulder_e, neck_r=neck_r, neck_h=neck_h,
-        waist=waist, punt=punt, lip=lip, cap=has_cap, cap_h=cap_h, cap_ribbed=ribbed,
+        waist=waist, punt=punt, lip=lip, cap=has_cap, cap_h=cap_h, cap_ribbed=ribbed, two_tone=two_tone,
     )  # fmt: skip
     return parts, params
 
@@ -636,6 +637,7 @@ def make_object(category: str, seed: int) -> trimesh.Trimesh:
         raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng([category_id(category), int(seed)])
     parts, params = FAMILIES[category](rng)
+    params = {k: bool(v) if isinstance(v, (bool, np.bool_)) else float(v) for k, v in params.items()}
     vertices, faces, colors, face_part, names = _assemble(parts)
     return _mesh(
         to_nocs_frame(vertices), faces, colors, face_part, names, category=category, seed=int(seed), params=params
@@ -683,7 +685,7 @@ def file_to_canonical_rotation(category: str, up: str = "z", front: str = "y") -
         if u @ ey > 0.5:
             return np.eye(3)
         if u @ ey < -0.5:
-            return rot_x(np.pi)
+            return np.round(rot_x(np.pi))  # rounded: exactly diag(1, -1, -1)
         return np.round(axis_angle_to_matrix(np.cross(u, ey), np.pi / 2))
     f = _axis(front)
     if abs(u @ f) > 0.5:
