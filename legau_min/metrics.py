@@ -175,47 +175,85 @@ def translation_error_cm(t_pred, t_gt) -> np.ndarray:
 
 # --- exact 3D IoU ----------------------------------------------------------------------------------
 
-_TRIPLES = np.array(list(itertools.combinations(range(12), 3)))  # (220, 3) plane triples
+_TOL = 1e-12  # in units of the largest box side: a vertex this close to a plane is on it (rounding is ~1e-15)
+_SNAP = 1e-6  # a plane of box 2 this close (normal and offset) to a face plane of box 1 is taken to be it
 
 
-def _box_halfspaces(R: np.ndarray, t: np.ndarray, s: np.ndarray):
-    """The 6 half-spaces n . x <= d of oriented boxes: normals (B, 6, 3), offsets (B, 6)."""
-    axes = np.swapaxes(R, -1, -2)  # rows = the box axes in world coordinates
-    n = np.concatenate([axes, -axes], 1)
-    d = np.einsum("bkj,bj->bk", n, t) + np.concatenate([s, s], 1) / 2
-    return n, d
+def _box_faces(R: np.ndarray, t: np.ndarray, s: np.ndarray) -> list[tuple[np.ndarray, float, np.ndarray]]:
+    """The 6 faces of the box (R, t, s) as (outward normal (3,), offset d, polygon (4, 3) in cyclic order),
+    with the box = {x : n . x <= d for every face}."""
+    faces = []
+    h = s / 2
+    for a in range(3):
+        u, v = (a + 1) % 3, (a + 2) % 3
+        for sign in (1.0, -1.0):
+            local = np.zeros((4, 3))
+            local[:, a] = sign * h[a]
+            local[:, u] = np.array([-1, 1, 1, -1]) * h[u]
+            local[:, v] = np.array([-1, -1, 1, 1]) * h[v]
+            n = sign * R[:, a]
+            faces.append((n, float(n @ t + h[a]), local @ R.T + t))
+    return faces
 
 
-def _convex_volume(n: np.ndarray, d: np.ndarray, verts: np.ndarray, eps: float) -> float:
-    """Volume of the convex polyhedron {x : n x <= d} with vertices `verts` (V, 3) (already feasible).
+def _order_polygon(points: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """Points (k, 3) of a convex polygon in the plane with normal n, deduplicated and in cyclic order."""
+    keep = [points[0]]
+    for p in points[1:]:
+        if all(np.linalg.norm(p - q) > _TOL for q in keep):
+            keep.append(p)
+    pts = np.array(keep)
+    if len(pts) < 3:
+        return pts
+    rel = pts - pts.mean(0)
+    u = rel[np.argmax(np.linalg.norm(rel, axis=1))]
+    u = u / np.linalg.norm(u)
+    w = np.cross(n, u)
+    return pts[np.argsort(np.arctan2(rel @ w, rel @ u))]
 
-    Sum over faces of area x (distance from an interior point to the face) / 3: a pyramid per face. A face is
-    the vertices lying on a plane, ordered by angle around their mean. Coincident planes (both boxes share a
-    face) are counted once.
-    """
-    if len(verts) < 4:
+
+def _clip(faces, m: np.ndarray, e: float):
+    """Clip a convex polyhedron, given by its faces, by the half-space m . x <= e (Sutherland-Hodgman on each
+    face, then the cut is closed by a cap polygon on the plane). Returns the new list of faces."""
+    out, cap = [], []
+    for n, d, P in faces:
+        dist = P @ m - e
+        if np.all(dist <= _TOL):  # entirely inside: unchanged (its points on the plane bound the cap)
+            out.append((n, d, P))
+            cap.extend(P[np.abs(dist) <= _TOL])
+            continue
+        kept = []
+        for i in range(len(P)):
+            j = (i + 1) % len(P)
+            if dist[i] <= _TOL:
+                kept.append(P[i])
+                if dist[i] >= -_TOL:
+                    cap.append(P[i])
+            if (dist[i] < -_TOL and dist[j] > _TOL) or (dist[i] > _TOL and dist[j] < -_TOL):
+                x = P[i] + (P[j] - P[i]) * (dist[i] / (dist[i] - dist[j]))  # the edge crosses the plane
+                kept.append(x)
+                cap.append(x)
+        if len(kept) >= 3:
+            out.append((n, d, np.array(kept)))
+    # a face already lying on the plane, facing the same way, *is* the cap: adding another would count it twice
+    on_plane = any(n @ m > 1 - _TOL and np.all(np.abs(P @ m - e) <= _TOL) for n, _, P in out)
+    if len(cap) >= 3 and not on_plane:
+        poly = _order_polygon(np.array(cap), m)
+        if len(poly) >= 3:
+            out.append((m, e, poly))
+    return out
+
+
+def _polyhedron_volume(faces) -> float:
+    """Volume of a convex polyhedron from its faces: one pyramid per face, apex at the mean vertex (inside)."""
+    if not faces:
         return 0.0
-    centre = verts.mean(0)
+    c = np.concatenate([P for _, _, P in faces]).mean(0)
     vol = 0.0
-    seen: list[tuple[np.ndarray, float]] = []
-    for ni, di in zip(n, d):
-        if any(np.dot(ni, nj) > 1 - 1e-9 and abs(di - dj) < eps for nj, dj in seen):
-            continue
-        seen.append((ni, di))
-        face = verts[np.abs(verts @ ni - di) < 10 * eps]
-        if len(face) < 3:
-            continue
-        c = face.mean(0)
-        u = face[np.argmax(np.linalg.norm(face - c, axis=1))] - c  # an in-plane direction
-        if np.linalg.norm(u) < eps:
-            continue
-        u /= np.linalg.norm(u)
-        w = np.cross(ni, u)
-        rel = face - c
-        order = np.argsort(np.arctan2(rel @ w, rel @ u))
-        p = rel[order]
-        area = 0.5 * abs(np.dot(np.cross(p, np.roll(p, -1, axis=0)).sum(0), ni))
-        vol += area * max(di - float(np.dot(ni, centre)), 0.0) / 3
+    for n, d, P in faces:
+        rel = P - P.mean(0)
+        area = 0.5 * abs(np.cross(rel, np.roll(rel, -1, axis=0)).sum(0) @ n)
+        vol += area * max(d - float(n @ c), 0.0) / 3
     return vol
 
 
@@ -225,10 +263,15 @@ def iou_3d(R1, t1, s1, R2, t2, s2, sym=None) -> np.ndarray:
     R: (B, 3, 3) or (3, 3);  t: (B, 3) centre, metres;  s: (B, 3) side lengths along the box's own axes.
     sym: None, or a label / list of B labels: box 1 (the prediction) is first snapped to its symmetric
     equivalent closest to box 2 (the ground truth), as cutoop evaluates.
-    The intersection of two convex boxes is the convex polyhedron bounded by their 12 half-spaces. Its
-    vertices are the feasible intersection points of 3 of the 12 planes (220 triples, solved in one batched
-    linear solve), and its volume is a sum of pyramids over its faces. Coordinates are centred on box 2 and
-    divided by the largest side, so the tolerances are relative.
+    The intersection of two boxes is convex: box 1's polyhedron clipped by box 2's 6 half-spaces, one at a
+    time, keeping every face as an explicit polygon (so nearly coincident faces, as in a near-perfect
+    prediction, never need to be told apart). Its volume is a sum of pyramids over its faces. Coordinates
+    are centred on box 2 and divided by the largest side, so the tolerances are relative.
+    Nearly coincident faces (a near-perfect prediction) are the one hard case of clipping: every vertex of
+    box 1's face is then within rounding of box 2's plane, "on" and "off" become arbitrary and the cap would
+    count the face twice. So a plane of box 2 within 1e-6 (normal and offset) of a face plane of box 1 is
+    replaced by that plane first. That moves the IoU by ~1e-5 at most (near the 1e-6 threshold); far from
+    it the result is exact to rounding.
     """
     single = np.ndim(R1) == 2
     R1, R2 = _as_batch(R1, "R1"), _as_batch(R2, "R2")
@@ -243,25 +286,21 @@ def iou_3d(R1, t1, s1, R2, t2, s2, sym=None) -> np.ndarray:
         raise ValueError("iou_3d: box sizes must be finite and positive, translations finite")
     if sym is not None:
         R1 = snap_rotation(R1, R2, sym)
-    L = np.maximum(s1.max(1), s2.max(1))[:, None]  # (B, 1) length unit
-    n1, d1 = _box_halfspaces(R1, (t1 - t2) / L, s1 / L)
-    n2, d2 = _box_halfspaces(R2, np.zeros_like(t2), s2 / L)
-    n, d = np.concatenate([n1, n2], 1), np.concatenate([d1, d2], 1)  # (B, 12, 3), (B, 12)
-
-    A = n[:, _TRIPLES]  # (B, 220, 3, 3)
-    b = d[:, _TRIPLES]  # (B, 220, 3)
-    ok = np.abs(np.linalg.det(A)) > 1e-9  # parallel planes have no single intersection point
-    A = np.where(ok[..., None, None], A, np.eye(3))
-    x = np.linalg.solve(A, b[..., None])[..., 0]  # (B, 220, 3)
-    eps = 1e-9
-    feasible = ok & np.all(np.einsum("bkj,bvj->bvk", n, x) <= d[:, None, :] + 1e-7, axis=-1)
-
-    vol1, vol2 = np.prod(s1 / L, 1), np.prod(s2 / L, 1)
     out = np.empty(B)
     for i in range(B):
-        inter = _convex_volume(n[i], d[i], x[i][feasible[i]], eps=max(eps, 1e-8))
-        inter = min(inter, vol1[i], vol2[i])  # rounding can only overshoot by ~1e-12
-        out[i] = inter / (vol1[i] + vol2[i] - inter)
+        L = max(s1[i].max(), s2[i].max())  # length unit
+        faces = _box_faces(R1[i], (t1[i] - t2[i]) / L, s1[i] / L)
+        planes1 = [(n, d) for n, d, _ in faces]
+        for m, e, _ in _box_faces(R2[i], np.zeros(3), s2[i] / L):
+            for n, d in planes1:
+                if np.abs(n - m).max() < _SNAP and abs(d - e) < _SNAP:
+                    m, e = n, d  # nearly coincident faces: see the docstring
+            faces = _clip(faces, m, e)
+            if not faces:
+                break
+        v1, v2 = np.prod(s1[i] / L), np.prod(s2[i] / L)
+        inter = min(_polyhedron_volume(faces), v1, v2)  # rounding can only overshoot by ~1e-15
+        out[i] = inter / (v1 + v2 - inter)
     return out[0] if single else out
 
 

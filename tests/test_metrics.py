@@ -161,6 +161,21 @@ def test_iou_rotated_boxes_match_monte_carlo():
         assert M.iou_3d(R2, t2, s2, R1, t1, s1) == pytest.approx(got, abs=1e-9)  # symmetric
 
 
+def test_iou_near_perfect_predictions_are_stable():
+    # nearly coincident faces are where clipping double-counts if done naively: 1 - IoU must stay O(eps)
+    rng = np.random.default_rng(10)
+    for eps in [0.0, 1e-12, 1e-9, 1e-7, 1e-6, 3e-6, 1e-5, 1e-4]:
+        for _ in range(10):
+            R, s = random_rotation(rng), rng.uniform(0.1, 1.0, 3)
+            tilt = axis_angle_to_matrix(rng.normal(size=3), eps)
+            got = M.iou_3d(R @ tilt, rng.normal(size=3) * eps, s, R, [0, 0, 0], s)
+            assert 0 <= 1 - got <= 100 * eps + 1e-5, (eps, got)
+    # an inner box lying on the outer box's face, slightly tilted
+    for eps in [0.0, 1e-9, 1e-5]:
+        got = M.iou_3d(rot_z(eps), [0.35, 0, 0], [0.3, 0.2, 0.1], I3, [0, 0, 0], [1, 1, 1])
+        assert got == pytest.approx(0.006, abs=1e-7)
+
+
 def test_iou_symmetric_snapping_and_bad_input():
     rng = np.random.default_rng(7)
     R = random_rotation(rng)
