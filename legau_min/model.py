@@ -1,0 +1,766 @@
+"""The LEGAU model in one file, in the order the paper describes it (LEGAU.tex, section 3).
+
+Given a cropped RGB image, the partial point cloud from depth (N points, camera frame, metres), the
+pixel of each point and the category's text embedding, LEGAU predicts the NOCS of every point, the
+pose (R, t) and size of the object, and a field of feature Gaussians in the canonical frame:
+
+    1. Config                          every size and switch, with three presets (tiny, small, paper)
+    2. building blocks                 MLP, Fourier features, Attention (qk-norm), LayerScale
+    3. local embedding  (sec. 3.3)     frozen image features at the points + PointNet, grouped into R*R tokens
+    4. text embedding   (sec. 3.3)     the category prompt's sentence embedding, as tokens or as AdaLN
+    5. field embedding  (sec. 3.3)     learnable triplane xy, xz, yz of R x R texels, each texel a token
+    6. backbone         (sec. 3.4)     L alternating blocks: global attention, local attention, text step, MLP
+    7. Gaussian decoder (sec. 3.5)     K grid centres, triplane sampled there, MLP to Gaussian attributes
+    8. NOCS and pose heads (sec. 3.6)  NOCS per point; rotation (6D), translation and size from pooled features
+    9. LEGAU                           the module that wires 3-8 together, and the checks on its input
+
+References: LEGAU (the paper beside the GUIDE); VGGT (alternating attention, qk-norm, LayerScale);
+EG3D (triplanes); DiT (adaLN-Zero conditioning); PointNet / PointNet++ (point encoder, farthest point
+sampling, grouping, inverse-distance feature propagation); Zhou et al. 2019 (6D rotations); GPV-Pose
+and AG-Pose (translation and size as residuals, y-first 6D decoding). Conventions: GUIDE section 2.
+
+Choices the paper leaves open, decided here (each is repeated where it is implemented):
+- Local tokens: M = R*R farthest-point-sampled centres (started from the point nearest the centroid, so
+  the choice does not depend on the points' order), each token the mean of its Voronoi cell (the points
+  nearest its centre); refined tokens go back to every point by inverse-distance weighting of its 3
+  nearest tokens.
+- Every point-side quantity is computed from *centred* points, and translation is the centroid plus a
+  residual, so moving the points by d moves the predicted translation by exactly d.
+- Rotation is always decoded y-first from the 6D output (y = the exact second column): the symmetry
+  axis of y-symmetric categories is then exactly the supervised column, and no per-sample switch that
+  would need the ground-truth symmetry at test time is required.
+- One MLP per block after the three attention steps (the paper's equation has none; VGGT has one after
+  each attention), to keep the step cheap on a CPU.
+- Text: `text_mode="cross1"` is the paper's cross-attention to a single text token (degenerate: with one
+  key the softmax is 1 and every token receives the same vector); "cross" attends to all T prompt
+  embeddings; "adaln" (default) modulates every sub-layer by a scale, shift and gate computed from the
+  text vector (adaLN-Zero, DiT), which changes each token differently.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from .encoder import sample_features
+from .geometry import rotation_6d_to_matrix
+
+# --------------------------------------------------------------------------------------------------
+# 1. Config
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Config:
+    # --- inputs ---
+    n_points: int = 1024  # N, points per sample; the batch must carry exactly this many
+    n_categories: int = 6  # categories in the registry; category ids index `mean_sizes`
+    mean_sizes: tuple | None = None  # (n_categories, 3) metres; None: categories.mean_sizes() when built
+    text_dim: int = 384  # D, width of the shipped sentence embeddings (MiniLM)
+    image_encoder: str | None = None  # frozen encoder weights: None = shipped file, "random" = random init
+    point_scale: float = 0.1  # metres per network unit: centred points are divided by this (objects ~0.1-0.5 m)
+    # --- transformer ---
+    width: int = 64  # C, token width
+    n_heads: int = 2  # attention heads (width / n_heads channels each; 32 per head is faster on a CPU than 16)
+    n_blocks: int = 4  # L, alternating blocks
+    mlp_ratio: float = 2.0  # hidden width of each block's MLP, as a multiple of C
+    layerscale_init: float = 0.01  # LayerScale on every residual branch (VGGT): blocks start near identity
+    n_freqs: int = 6  # Fourier frequencies of the positional features (xyz of local tokens, uv of texels)
+    # --- local embedding ---
+    pointnet_hidden: tuple = (64, 128)  # PointNet 3 -> h1 -> h2 (then -> C with the max-pooled global feature)
+    plane_res: int = 8  # R: each plane is R x R texels, and there are R*R local tokens (one reshape for both)
+    n_interp: int = 3  # refined tokens are interpolated back to each point from its n_interp nearest
+    # --- field embedding and Gaussians ---
+    use_field: bool = True  # ablation: False = no triplane tokens and no Gaussian branch
+    plane_channels: int = 32  # C_F: channels of the learned planes (projected to C) and of the decoded planes
+    gaussian_grid: tuple = (12, 12, 12)  # (gx, gy, gz) regular grid of Gaussian centres in the cube: K = product
+    semantic_features: bool = True  # ablation: False = no per-Gaussian feature channels (no feature loss)
+    feature_dim: int = 16  # C_f, feature channels per Gaussian; must equal the FeaturePCA width of the targets
+    decoder_hidden: int = 64  # hidden width of the Gaussian attribute MLP
+    offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
+    scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
+    init_opacity: float = 0.1  # opacity at initialisation (mostly transparent, GUIDE section 3)
+    # --- text ---
+    use_text: bool = True  # ablation: False = no text at all; the category enters only via the mean size
+    text_mode: str = "adaln"  # "cross1" (paper, one token), "cross" (all T prompts) or "adaln" (see docstring)
+    # --- heads ---
+    head_hidden: int = 64  # hidden width of the NOCS head
+    pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
+
+    @property
+    def n_local(self) -> int:
+        """M, the number of local tokens (= R*R texels of one plane)."""
+        return self.plane_res**2
+
+    @property
+    def n_gaussians(self) -> int:
+        """K, the number of Gaussians (= gx * gy * gz)."""
+        return math.prod(self.gaussian_grid)
+
+    @classmethod
+    def tiny(cls, **kw) -> Config:
+        """Tests and notebooks: forward+backward of a batch of 2 in a few tens of milliseconds."""
+        d = dict(width=32, n_heads=2, n_blocks=2, pointnet_hidden=(32, 64), plane_res=4)
+        d.update(
+            plane_channels=16, gaussian_grid=(8, 8, 8), feature_dim=8, decoder_hidden=32, head_hidden=32, pose_hidden=16
+        )
+        return cls(**{**d, **kw})
+
+    @classmethod
+    def small(cls, **kw) -> Config:
+        """The CPU training default (the field defaults): width 64, 4 blocks, 3 x 8 x 8 planes, K = 1728."""
+        return cls(**kw)
+
+    @classmethod
+    def paper(cls, **kw) -> Config:
+        """The paper's dimensions (section 4): L = 12, width 256, planes 3 x 32 x 32 x 32, K = 131,072.
+
+        K is a regular 64 x 32 x 64 grid (x, y, z) of the canonical cube (the paper says "uniformly sampled grid
+        centres" without the layout). M = 32*32 = 1024 local tokens = N, so every point is a token. The text
+        step is the paper's cross-attention to one token. Constructible and countable; not meant for a CPU.
+        """
+        d = dict(width=256, n_heads=8, n_blocks=12, mlp_ratio=4.0, pointnet_hidden=(128, 128), plane_res=32)
+        d.update(plane_channels=32, gaussian_grid=(64, 32, 64), feature_dim=32, text_mode="cross1")
+        d.update(decoder_hidden=128, head_hidden=256, pose_hidden=128)
+        return cls(**{**d, **kw})
+
+    def __post_init__(self):
+        if self.text_mode not in ("cross1", "cross", "adaln"):
+            raise ValueError(f"Config.text_mode must be 'cross1', 'cross' or 'adaln', got {self.text_mode!r}")
+        if self.width % self.n_heads:
+            raise ValueError(f"Config.width ({self.width}) must be divisible by n_heads ({self.n_heads})")
+        if self.n_local > self.n_points:
+            raise ValueError(f"plane_res**2 = {self.n_local} local tokens exceed n_points = {self.n_points}")
+        if not 1 <= self.n_interp <= self.n_local:
+            raise ValueError(f"Config.n_interp must be in [1, plane_res**2 = {self.n_local}], got {self.n_interp}")
+        if len(self.gaussian_grid) != 3 or min(self.gaussian_grid) < 1:
+            raise ValueError(f"Config.gaussian_grid must be three positive counts, got {self.gaussian_grid}")
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Building blocks
+# --------------------------------------------------------------------------------------------------
+
+
+def mlp(dims: list[int], norm: bool = True) -> nn.Sequential:
+    """Linear layers dims[0] -> ... -> dims[-1], LayerNorm + SiLU between them (none after the last)."""
+    layers: list[nn.Module] = []
+    for i in range(len(dims) - 1):
+        layers.append(nn.Linear(dims[i], dims[i + 1]))
+        if i < len(dims) - 2:
+            layers += [nn.LayerNorm(dims[i + 1]), nn.SiLU()] if norm else [nn.SiLU()]
+    return nn.Sequential(*layers)
+
+
+def fourier_features(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
+    """x: (..., d) -> (..., d * 2 * n_freqs): sin and cos of pi 2^k x for k < n_freqs (NeRF's encoding).
+
+    Inputs are expected in about [-1, 1]; the lowest frequency then sees half a period over the range.
+    """
+    freqs = math.pi * 2.0 ** torch.arange(n_freqs, dtype=x.dtype, device=x.device)  # (F,)
+    a = x[..., None] * freqs  # (..., d, F)
+    return torch.cat([a.sin(), a.cos()], -1).flatten(-2)
+
+
+class Attention(nn.Module):
+    """Multi-head attention with qk-norm (LayerNorm of each head's q and k, as in VGGT).
+
+    forward(x: (B, S, C), ctx: (B, T, C) or None) -> (B, S, C). With ctx None it is self-attention over
+    the S tokens; otherwise the S tokens attend to the T context tokens (cross-attention).
+    qk-norm bounds the logits, which keeps attention from saturating early in training.
+    """
+
+    def __init__(self, dim: int, n_heads: int):
+        super().__init__()
+        self.n_heads, self.head_dim = n_heads, dim // n_heads
+        self.q = nn.Linear(dim, dim)
+        self.kv = nn.Linear(dim, 2 * dim)
+        self.q_norm, self.k_norm = nn.LayerNorm(self.head_dim), nn.LayerNorm(self.head_dim)
+        self.proj = nn.Linear(dim, dim)
+
+    def _qkv(self, x: torch.Tensor, ctx: torch.Tensor | None):
+        B, S, C = x.shape
+        ctx = x if ctx is None else ctx
+        q = self.q(x).view(B, S, self.n_heads, self.head_dim).transpose(1, 2)  # (B, H, S, hd)
+        k, v = self.kv(ctx).view(B, ctx.shape[1], 2, self.n_heads, self.head_dim).permute(2, 0, 3, 1, 4)
+        return self.q_norm(q), self.k_norm(k), v  # q (B, H, S, hd); k, v (B, H, T, hd)
+
+    def forward(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        q, k, v = self._qkv(x, ctx)
+        out = F.scaled_dot_product_attention(q, k, v)  # (B, H, S, hd)
+        return self.proj(out.transpose(1, 2).reshape(x.shape))
+
+    def weights(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
+        """The attention map softmax(q k^T / sqrt(hd)), (B, H, S, T), for inspection (notebook 03)."""
+        q, k, _ = self._qkv(x, ctx)
+        return torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.head_dim), -1)
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. Local embedding: image features at the points + PointNet, grouped into R*R tokens
+# --------------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def farthest_point_sample(points: torch.Tensor, m: int) -> torch.Tensor:
+    """Indices (B, m) int64 of m farthest-point-sampled points of points (B, N, 3).
+
+    Starts from the point nearest the centroid, then repeatedly takes the point farthest from those taken.
+    Every step compares distances only (computed per element, coordinate by coordinate), so the chosen
+    *set* does not depend on the points' order; exact distance ties, which have probability zero for real
+    depth, go to the lower index.
+    """
+    B, N, _ = points.shape
+    if m >= N:  # every point is a token: nothing to choose
+        return torch.arange(N, device=points.device).expand(B, N).clone()
+    x, y, z = (c.contiguous() for c in points.unbind(-1))  # (B, N) each: contiguous rows are faster
+    cur = (points - points.mean(1, keepdim=True)).square().sum(-1).argmin(1, keepdim=True)  # (B, 1)
+    idx = torch.empty(B, m, dtype=torch.long, device=points.device)
+    dist = torch.full((B, N), float("inf"), dtype=points.dtype, device=points.device)
+    for i in range(m):
+        idx[:, i : i + 1] = cur
+        d = (x - x.gather(1, cur)).square_() + (y - y.gather(1, cur)).square_() + (z - z.gather(1, cur)).square_()
+        torch.minimum(dist, d, out=dist)
+        cur = dist.argmax(1, keepdim=True)
+    return idx
+
+
+@torch.no_grad()
+def nearest_centres(points: torch.Tensor, centres: torch.Tensor, n: int):
+    """The n nearest centres of every point, nearest first, and their inverse-squared-distance weights.
+
+    points: (B, N, 3), centres: (B, M, 3). Returns idx (B, N, n) int64 and w (B, N, n), rows summing to 1
+    (PointNet++ feature propagation). idx[..., 0] is the point's Voronoi cell. Distances are computed per
+    element (no matrix-product shortcut, whose rounding could depend on the position in the matrix).
+    """
+    d2 = sum((points[:, :, None, i] - centres[:, None, :, i]).square() for i in range(3))  # (B, N, M)
+    idx, dist = [], []
+    for _ in range(n):  # n rounds of min are cheaper than topk for n = 3
+        d, i = d2.min(2, keepdim=True)
+        idx.append(i)
+        dist.append(d)
+        d2.scatter_(2, i, float("inf"))
+    w = 1.0 / (torch.cat(dist, 2) + 1e-6)
+    return torch.cat(idx, 2), w / w.sum(-1, keepdim=True)
+
+
+class PointEncoder(nn.Module):
+    """PointNet with LayerNorm (BatchNorm is fragile at small batch) on centred, scaled points.
+
+    points: (B, N, 3) -> (B, N, C): a shared MLP 3 -> h1 -> h2 per point (h), the max-pooled global feature
+    (g), and W [h, g] written as W_h h + W_g g so the global half is projected once per sample, not per point.
+    """
+
+    def __init__(self, hidden: tuple, out_dim: int):
+        super().__init__()
+        h1, h2 = hidden
+        self.local = nn.Sequential(mlp([3, h1, h2]), nn.LayerNorm(h2), nn.SiLU())
+        self.out_local, self.out_global = nn.Linear(h2, out_dim), nn.Linear(h2, out_dim, bias=False)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        h = self.local(points)  # (B, N, h2)
+        return self.out_local(h) + self.out_global(h.amax(1, keepdim=True))  # (B, N, C)
+
+
+class LocalEmbedding(nn.Module):
+    """The paper's local embedding phi_L: image + geometry per point, grouped into M = R*R tokens.
+
+    forward(points (B, N, 3) centred and scaled, img (B, N, C_img) image features at the points) returns
+      tokens  (B, M, C): the mean fused feature of each token's Voronoi cell (the points nearer to its
+        centre than to any other), plus Fourier features of its centre;
+      point_feats (B, N, C): the fused per-point features (the NOCS head's skip connection);
+      centre_idx (B, M): the point at each token's centre (farthest point sampling);
+      interp (B, N, M): the propagation matrix, each row holding a point's weights on its n_interp nearest
+        tokens (zero elsewhere), so that `interp @ tokens` gives per-point features.
+    Grouping and propagation are both written as (mostly zero) matrices applied by one batched product:
+    on a CPU that is several times faster than gathering neighbours, and it reads as what it is, a fixed
+    linear map per sample. Mean rather than max pooling for the same reason (max over cells needs a
+    scatter-max, ~4x slower here); Voronoi cells use every point exactly once.
+    """
+
+    def __init__(self, cfg: Config, img_dim: int):
+        super().__init__()
+        self.cfg = cfg
+        C = cfg.width
+        self.points = PointEncoder(cfg.pointnet_hidden, C)
+        self.fuse = nn.Sequential(mlp([img_dim + C, C, C]), nn.LayerNorm(C), nn.SiLU())
+        self.pos = nn.Linear(3 * 2 * cfg.n_freqs, C)
+
+    def forward(self, points: torch.Tensor, img: torch.Tensor):
+        cfg = self.cfg
+        B, N, _ = points.shape
+        M = cfg.n_local
+        f = self.fuse(torch.cat([img, self.points(points)], -1))  # (B, N, C)
+        with torch.no_grad():  # which point goes with which token: discrete choices from the positions alone
+            centre_idx = farthest_point_sample(points, M)  # (B, M)
+            centres = torch.gather(points, 1, centre_idx[..., None].expand(-1, -1, 3))  # (B, M, 3)
+            idx, w = nearest_centres(points, centres, cfg.n_interp)  # (B, N, n) each
+            interp = f.new_zeros(B, N, M).scatter_(2, idx, w)  # (B, N, M)
+            pool = f.new_zeros(B, N, M).scatter_(2, idx[..., :1], 1.0).transpose(1, 2)  # (B, M, N) cell one-hot
+            pool = pool / pool.sum(2, keepdim=True).clamp_min(1)  # rows average their cell
+        tokens = pool @ f + self.pos(fourier_features(centres, cfg.n_freqs))  # (B, M, C)
+        return tokens, f, centre_idx, interp
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. Text embedding
+# --------------------------------------------------------------------------------------------------
+
+
+class TextEmbedding(nn.Module):
+    """The category prompt(s) phi_C, projected to the token width.
+
+    text_emb: (B, T, D) sentence embeddings of the category's T prompt variants (prompt 0 is the paper's).
+    Returns tokens (B, T', C) for cross-attention (T' = 1 in "cross1" mode, T in "cross" mode) and the
+    vector (B, C) of prompt 0 for "adaln" mode. This is the model's only knowledge of the category.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.mode = cfg.text_mode
+        self.proj = nn.Sequential(nn.LayerNorm(cfg.text_dim), nn.Linear(cfg.text_dim, cfg.width))
+
+    def forward(self, text_emb: torch.Tensor):
+        if self.mode == "cross1":
+            text_emb = text_emb[:, :1]
+        tokens = self.proj(text_emb)  # (B, T', C)
+        return tokens, F.silu(tokens[:, 0])
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. Field embedding: the learnable triplane
+# --------------------------------------------------------------------------------------------------
+
+PLANE_AXES = ((0, 1), (0, 2), (1, 2))
+"""The (u, v) coordinate axes of the planes xy, xz and yz (EG3D's released code has xy, xz, zx: a bug)."""
+
+
+def sample_triplane(planes: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
+    """Sum over the planes xy, xz, yz of bilinear samples at the projections of xyz (paper eq. 3).
+
+    planes: (B, 3, C, R, R); plane p's texel [j, i] (row j, column i) has its centre at
+      (u, v) = ((i + 0.5)/R - 0.5, (j + 0.5)/R - 0.5), where (u, v) = (x, y), (x, z), (y, z) for p = 0, 1, 2.
+    xyz: (B, K, 3) canonical coordinates in [-0.5, 0.5]^3. Returns (B, K, C).
+    Sampling is bilinear, align_corners=False (texel centres as above), padding_mode="border" (outside the
+    outermost texel centres the edge value is held).
+    """
+    B, P, C, R, _ = planes.shape
+    uv = torch.stack([xyz[..., list(a)] for a in PLANE_AXES], 1)  # (B, 3, K, 2)
+    grid = (2 * uv).reshape(B * P, 1, -1, 2)  # grid x = u indexes columns, grid y = v indexes rows
+    out = F.grid_sample(planes.reshape(B * P, C, R, R), grid, padding_mode="border", align_corners=False)
+    return out.view(B, P, C, -1).sum(1).transpose(1, 2)  # (B*3, C, 1, K) -> (B, K, C)
+
+
+def interp_matrix(coords: torch.Tensor, res: int) -> torch.Tensor:
+    """(g, res) 1D linear-interpolation weights from res texel centres to the coordinates coords (g,).
+
+    The same rule as `sample_triplane` along one axis: texel a has its centre at (a + 0.5)/res - 0.5, and
+    coordinates beyond the outermost centres take the edge texel (border padding). Rows sum to 1.
+    """
+    s = ((coords + 0.5) * res - 0.5).clamp(0, res - 1)  # continuous texel index
+    a0 = s.floor().long().clamp(max=res - 1)
+    a1 = (a0 + 1).clamp(max=res - 1)
+    w1 = s - a0
+    W = torch.zeros(len(coords), res, dtype=coords.dtype)
+    W.scatter_add_(1, a0[:, None], (1 - w1)[:, None])
+    return W.scatter_add_(1, a1[:, None], w1[:, None])
+
+
+def sample_triplane_grid(planes: torch.Tensor, weights: tuple) -> torch.Tensor:
+    """`sample_triplane` at every centre of a regular grid, in three small matrix products and one broadcast.
+
+    planes: (B, 3, R, R, C) channels last, [b, p, row j (v), column i (u), c]; weights: (Wx (gx, R), Wy (gy, R),
+    Wz (gz, R)) from `interp_matrix`. Returns (B, gx, gy, gz, C). On a grid, bilinear sampling of a plane is
+    separable (interpolate the rows, then the columns), and each plane ignores one axis, so
+    psi[i, j, k] = A_xy[i, j] + A_xz[i, k] + A_yz[j, k]: the grid costs O(g^2 R) per plane instead of O(g^3).
+    """
+    Wx, Wy, Wz = weights
+    a_xy = torch.einsum("ia,jb,nbac->nijc", Wx, Wy, planes[:, 0])  # (B, gx, gy, C): u = x, v = y
+    a_xz = torch.einsum("ia,kb,nbac->nikc", Wx, Wz, planes[:, 1])  # (B, gx, gz, C): u = x, v = z
+    a_yz = torch.einsum("ja,kb,nbac->njkc", Wy, Wz, planes[:, 2])  # (B, gy, gz, C): u = y, v = z
+    return a_xy[:, :, :, None] + a_xz[:, :, None] + a_yz[:, None]
+
+
+class TriplaneField(nn.Module):
+    """The field embedding Phi_G: three learnable planes of R x R texels with C_F channels.
+
+    tokens(B) -> (B, 3 R^2, C): each texel is a token, projected from C_F to the width C, plus a fixed 2D
+    Fourier encoding of its centre (through a learned linear map), so attention sees the geometry from the
+    start; the group embedding that tells the three planes apart is added by the model.
+    The decoded planes are sampled with `sample_triplane` (any points) or `sample_triplane_grid` (a grid).
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        R, CF = cfg.plane_res, cfg.plane_channels
+        self.planes = nn.Parameter(0.02 * torch.randn(3, R, R, CF))  # (3, R, R, C_F): [p, row j, col i]
+        self.proj = nn.Linear(CF, cfg.width)
+        c = (torch.arange(R) + 0.5) / R - 0.5
+        vv, uu = torch.meshgrid(c, c, indexing="ij")  # row j <-> v, column i <-> u
+        self.register_buffer("texel_uv", torch.stack([uu, vv], -1).view(R * R, 2), persistent=False)
+        self.pos = nn.Linear(2 * 2 * cfg.n_freqs, cfg.width)
+        self.n_freqs = cfg.n_freqs
+
+    def tokens(self, batch_size: int) -> torch.Tensor:
+        pe = self.pos(fourier_features(2 * self.texel_uv, self.n_freqs))  # (R^2, C), shared by the planes
+        t = self.proj(self.planes).flatten(1, 2) + pe  # (3, R^2, C)
+        return t.flatten(0, 1).expand(batch_size, -1, -1)  # (B, 3 R^2, C)
+
+
+# --------------------------------------------------------------------------------------------------
+# 6. Backbone: alternating attention
+# --------------------------------------------------------------------------------------------------
+
+
+class AlternatingBlock(nn.Module):
+    """One alternating block over the token sequence (paper eq. 2, plus an MLP):
+
+        x = x + GlobalAttn(LN(x))              all G*M tokens of a sample attend to each other
+        x = x + LocalAttn(LN(x))               within each group: (B, G*M, C) -> (B*G, M, C), one reshape
+        x = x + CrossAttn(LN(x), text)         only in text_mode "cross1"/"cross"
+        x = x + MLP(LN(x))
+
+    x: (B, G*M, C) with G groups of M tokens (the planes xy, xz, yz and the local tokens: G = 4, or G = 1
+    without the field). Pre-norm, qk-norm, LayerScale (every branch starts scaled by 0.01). In "adaln" mode
+    the text vector (B, C) instead sets, per sub-layer, LN(x) (1 + scale) + shift and a gate (1 + g) on the
+    branch (adaLN-Zero: the modulation starts at zero, so the block starts text-blind and learns to listen).
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        C, hidden = cfg.width, int(cfg.mlp_ratio * cfg.width)
+        self.mode = cfg.text_mode if cfg.use_text else None
+        ls = lambda: nn.Parameter(cfg.layerscale_init * torch.ones(C))  # LayerScale of one branch
+        self.norm_global, self.global_attn, self.ls_global = nn.LayerNorm(C), Attention(C, cfg.n_heads), ls()
+        self.norm_local, self.local_attn, self.ls_local = nn.LayerNorm(C), Attention(C, cfg.n_heads), ls()
+        if self.mode in ("cross1", "cross"):
+            self.norm_cross, self.cross_attn, self.ls_cross = nn.LayerNorm(C), Attention(C, cfg.n_heads), ls()
+        self.norm_mlp, self.ls_mlp = nn.LayerNorm(C), ls()
+        self.mlp = nn.Sequential(nn.Linear(C, hidden), nn.SiLU(), nn.Linear(hidden, C))
+        if self.mode == "adaln":  # (shift, scale, gate) for the global, local and MLP sub-layers
+            self.ada = nn.Linear(C, 9 * C)
+            nn.init.zeros_(self.ada.weight)
+            nn.init.zeros_(self.ada.bias)
+
+    def forward(self, x: torch.Tensor, n_groups: int, text_tokens=None, text_vec=None) -> torch.Tensor:
+        """x: (B, G*M, C); text_tokens (B, T, C) for the cross modes, text_vec (B, C) for adaln."""
+        B, S, C = x.shape
+        G, M = n_groups, S // n_groups
+        ada = self.ada(text_vec)[:, None].chunk(9, -1) if self.mode == "adaln" else None  # 9 x (B, 1, C)
+
+        def branch(j, norm, fn, ls, h):  # the residual branch j (0 global, 1 local, 2 MLP) of the block
+            h = norm(h)
+            if ada is not None:
+                shift, scale, gate = ada[3 * j : 3 * j + 3]
+                return ls * (1 + gate) * fn(h * (1 + scale) + shift)
+            return ls * fn(h)
+
+        x = x + branch(0, self.norm_global, self.global_attn, self.ls_global, x)  # over all G*M tokens
+        local_attn = lambda h: self.local_attn(h.reshape(B * G, M, C)).reshape(B, S, C)  # within each group
+        x = x + branch(1, self.norm_local, local_attn, self.ls_local, x)
+        if self.mode in ("cross1", "cross"):
+            x = x + self.ls_cross * self.cross_attn(self.norm_cross(x), text_tokens)
+        x = x + branch(2, self.norm_mlp, self.mlp, self.ls_mlp, x)
+        return x
+
+
+# --------------------------------------------------------------------------------------------------
+# 7. Gaussian decoder
+# --------------------------------------------------------------------------------------------------
+
+
+class GaussianDecoder(nn.Module):
+    """Feature Gaussians from the refined triplane (paper section 3.5), in the canonical cube [-0.5, 0.5]^3.
+
+    forward(plane_tokens: (B, 3, R, R, C)) -> dict of (B, K, .) tensors:
+      means (B, K, 3)      grid centre + offset, |offset| <= offset_cells cells per axis (tanh bound)
+      quats (B, K, 4)      (w, x, y, z), normalize(raw + (1, 0, 0, 0)): identity at initialisation
+      scales (B, K, 3)     linear, cell * (lo + (hi - lo) sigmoid(raw)), with cell the geometric-mean cell side
+      opacities (B, K)     sigmoid(raw + logit(init_opacity)): mostly transparent at initialisation
+      colors (B, K, 3)     sigmoid(raw), RGB in [0, 1]
+      features (B, K, C_f) linear (None when semantic_features is off)
+    The K centres are a regular gx x gy x gz grid (`centres`, (K, 3), x slowest, z fastest), where the triplane is
+    sampled by `sample_triplane_grid` (equal to `sample_triplane` at the centres, much cheaper). The last layer
+    is zero-initialised, so every Gaussian starts identical (centred in its cell, 0.6 cell wide, opacity
+    0.1, grey), except the feature rows, which get a small random init: a cosine loss has no useful gradient
+    at an all-zero feature.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.cfg = cfg
+        self.to_planes = nn.Sequential(nn.LayerNorm(cfg.width), nn.Linear(cfg.width, cfg.plane_channels))
+        gx, gy, gz = cfg.gaussian_grid
+        axes = [(torch.arange(g) + 0.5) / g - 0.5 for g in (gx, gy, gz)]
+        centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).view(-1, 3)  # (K, 3)
+        self.register_buffer("centres", centres, persistent=False)
+        self.register_buffer("cell", 1.0 / torch.tensor([gx, gy, gz], dtype=torch.float32), persistent=False)
+        for name, a in zip("xyz", axes):  # the fixed bilinear weights from texels to the grid, per axis
+            self.register_buffer(f"w{name}", interp_matrix(a, cfg.plane_res), persistent=False)
+        self.n_feat = cfg.feature_dim if cfg.semantic_features else 0
+        self.mlp = mlp([cfg.plane_channels, cfg.decoder_hidden, cfg.decoder_hidden], norm=False)
+        self.act = nn.SiLU()
+        self.out = nn.Linear(cfg.decoder_hidden, 3 + 4 + 3 + 1 + 3 + self.n_feat)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+        if self.n_feat:
+            nn.init.normal_(self.out.weight[-self.n_feat :], std=0.1)
+
+    def forward(self, plane_tokens: torch.Tensor) -> dict:
+        cfg = self.cfg
+        B = plane_tokens.shape[0]
+        planes = self.to_planes(plane_tokens)  # (B, 3, R, R, C_F)
+        psi = sample_triplane_grid(planes, (self.wx, self.wy, self.wz)).reshape(B, -1, planes.shape[-1])  # (B, K, C_F)
+        raw = self.out(self.act(self.mlp(psi)))  # (B, K, 14 + C_f)
+        off, q, s, o, c, f = raw.split([3, 4, 3, 1, 3, self.n_feat], -1)
+        lo, hi = cfg.scale_range
+        cell = self.cell.prod() ** (1 / 3)
+        return dict(
+            means=self.centres + torch.tanh(off) * cfg.offset_cells * self.cell,
+            quats=F.normalize(q + q.new_tensor([1.0, 0.0, 0.0, 0.0]), dim=-1),
+            scales=cell * (lo + (hi - lo) * torch.sigmoid(s)),
+            opacities=torch.sigmoid(o[..., 0] + math.log(cfg.init_opacity / (1 - cfg.init_opacity))),
+            colors=torch.sigmoid(c),
+            features=f if self.n_feat else None,
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# 8. NOCS and pose heads
+# --------------------------------------------------------------------------------------------------
+
+
+class NOCSHead(nn.Module):
+    """NOCS per point from the refined local tokens (paper eq. 5).
+
+    forward(point_tokens (B, N, C) refined tokens interpolated to the points, point_feats (B, N, C) the
+    pre-transformer fused features (skip connection: the tokens are coarse, the points are not))
+    -> nocs (B, N, 3), 0.5 + MLP(.), so the untrained head predicts the cube's centre.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.mlp = mlp([2 * cfg.width, cfg.head_hidden, cfg.head_hidden, 3])
+
+    def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
+        return 0.5 + self.mlp(torch.cat([point_tokens, point_feats], -1))
+
+
+class PoseHead(nn.Module):
+    """Rotation (6D), translation and size from concat[MLP(tokens), MLP(NOCS), MLP(points)] (paper eq. 6-8).
+
+    forward(tokens (B, M, C) refined local tokens, interp (B, N, M) the local embedding's propagation matrix,
+    nocs (B, N, 3), points (B, N, 3) centred and scaled) -> (rot6d (B, 6), dt (B, 3), ds (B, 3)).
+    MLP(tokens) runs on the M tokens (the paper's local embeddings) and is then interpolated to the N points
+    like the tokens themselves (M << N: cheaper than running it per point). Per point, the three MLPs' outputs
+    are concatenated and mixed by a linear layer
+    before pooling, so that a point's NOCS and its position meet (that pairing is what fixes the rotation).
+    A linear layer after an MLP's last linear layer is one linear layer, so concat + mix is written as
+    the sum of the three MLPs with 2H outputs: W [a; b; c] = W_a a + W_b b + W_c c, with no concatenated
+    copy. The mixed features are max- and mean-pooled over the points (order-independent) and mapped to
+    12 numbers. rot6d = raw + (1, 0, 0, 0, 1, 0), the identity's 6D, so decoding never starts from a near-zero
+    vector; dt and ds (network units) start at exactly zero. The model turns them into
+    t = centroid + point_scale dt and size = mean_size + point_scale ds.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        H = cfg.pose_hidden
+        self.from_tokens = mlp([cfg.width, H, 2 * H], norm=False)
+        self.from_nocs = mlp([3, H, 2 * H], norm=False)
+        self.from_points = mlp([3, H, 2 * H], norm=False)
+        self.out = mlp([4 * H, 2 * H, 12])
+        nn.init.zeros_(self.out[-1].weight[6:])
+        nn.init.zeros_(self.out[-1].bias[6:])
+        self.register_buffer("rot6d_identity", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), persistent=False)
+
+    def forward(self, tokens, interp, nocs, points):
+        f = interp @ self.from_tokens(tokens)  # (B, N, 2H)
+        f = f + self.from_nocs(nocs - 0.5) + self.from_points(points)
+        f = F.silu(f)  # (B, N, 2H) = SiLU(mix(concat[MLP(tokens), MLP(NOCS), MLP(points)]))
+        raw = self.out(torch.cat([f.amax(1), f.mean(1)], -1))  # (B, 12)
+        return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
+
+
+# --------------------------------------------------------------------------------------------------
+# 9. LEGAU
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class LEGAUOutput:
+    """Everything the model predicts for a batch of B samples (N points, K Gaussians, M = R*R local tokens)."""
+
+    nocs: torch.Tensor  # (B, N, 3) NOCS of each input point, ~[0, 1]
+    rot6d: torch.Tensor  # (B, 6) raw 6D rotation [a1 (x column), a2 (y column)]
+    rotation: torch.Tensor  # (B, 3, 3) rot6d decoded y-first: object (canonical) to camera
+    translation: torch.Tensor  # (B, 3) metres, camera frame: the bounding-box centre
+    size: torch.Tensor  # (B, 3) metres, bounding-box side lengths
+    local_tokens: torch.Tensor  # (B, M, C) refined local tokens
+    local_index: torch.Tensor  # (B, M) int64: the point at the centre of each local token
+    plane_tokens: torch.Tensor | None = None  # (B, 3, R, R, C) refined triplane (xy, xz, yz); None without field
+    # the Gaussians, canonical frame (cube [-0.5, 0.5]^3), ready for splat.rasterize; None without the field
+    means: torch.Tensor | None = None  # (B, K, 3)
+    quats: torch.Tensor | None = None  # (B, K, 4) unit, (w, x, y, z)
+    scales: torch.Tensor | None = None  # (B, K, 3) linear, canonical units
+    opacities: torch.Tensor | None = None  # (B, K) in (0, 1)
+    colors: torch.Tensor | None = None  # (B, K, 3) in (0, 1)
+    features: torch.Tensor | None = None  # (B, K, C_f); None also when semantic_features is off
+    extras: dict = field(default_factory=dict)  # anything else a caller asked to inspect
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+def check_batch(batch, cfg: Config) -> None:
+    """Raise a ValueError naming the field and the expected shape unless `batch` is a valid model input.
+
+    Reads rgb (B, 3, H, W) float, points (B, N, 3) float finite with N = cfg.n_points, uv (B, N, 2) float
+    finite, category_id (B,) integer in [0, n_categories), and text_emb (B, T, D = cfg.text_dim) when the
+    text is used.
+    """
+    need = {
+        "rgb": "(B, 3, H, W) float image in [0, 1]",
+        "points": f"(B, {cfg.n_points}, 3) float camera-frame metres",
+        "uv": f"(B, {cfg.n_points}, 2) float pixel coordinates",
+        "category_id": "(B,) int64 category index",
+        "text_emb": f"(B, T, {cfg.text_dim}) float prompt embeddings",
+    }
+    for name, what in need.items():
+        _check(isinstance(getattr(batch, name, None), torch.Tensor), f"batch.{name} must be a tensor {what}")
+    rgb, pts, uv, cat, txt = (getattr(batch, n) for n in need)
+    B = rgb.shape[0] if rgb.ndim else -1
+    _check(rgb.ndim == 4 and rgb.shape[1] == 3, f"batch.rgb must be {need['rgb']}, got shape {tuple(rgb.shape)}")
+    for name, t, tail in (("points", pts, (cfg.n_points, 3)), ("uv", uv, (cfg.n_points, 2))):
+        _check(
+            t.ndim == 3 and t.shape[0] == B and tuple(t.shape[1:]) == tail,
+            f"batch.{name} must be {need[name]} with B = {B}, got shape {tuple(t.shape)} (Config.n_points = {cfg.n_points})",
+        )
+    for name, t in (("rgb", rgb), ("points", pts), ("uv", uv), ("text_emb", txt)):
+        _check(t.is_floating_point(), f"batch.{name} must be a float tensor, got dtype {t.dtype}")
+    _check(
+        bool(torch.isfinite(pts).all()),
+        "batch.points contains NaN or inf: drop invalid depth before sampling the points",
+    )
+    _check(bool(torch.isfinite(uv).all()), "batch.uv contains NaN or inf")
+    _check(
+        cat.shape == (B,) and not cat.is_floating_point() and not cat.is_complex(),
+        f"batch.category_id must be {need['category_id']} with B = {B}, got shape {tuple(cat.shape)} dtype {cat.dtype}",
+    )
+    bad = cat[(cat < 0) | (cat >= cfg.n_categories)]
+    _check(
+        bad.numel() == 0,
+        f"batch.category_id has {bad.tolist()} outside the registry's [0, {cfg.n_categories}): use categories.category_id(name)",
+    )
+    if cfg.use_text:
+        _check(
+            txt.ndim == 3 and txt.shape[0] == B and txt.shape[1] >= 1 and txt.shape[2] == cfg.text_dim,
+            f"batch.text_emb must be {need['text_emb']} with B = {B}, got shape {tuple(txt.shape)}",
+        )
+
+
+class LEGAU(nn.Module):
+    """The LEGAU network: forward(batch) -> LEGAUOutput.
+
+    `batch` is a data.Batch or any object with the attributes that `check_batch` reads. The frozen image
+    encoder (encoder.load_image_encoder(cfg.image_encoder), or the module passed as `image_encoder`) runs under
+    no_grad and stays in eval mode; its features can also be passed precomputed as `image_features`
+    (B, C_img, H', W') to skip it (they can be cached: the encoder never changes).
+    With use_text the category reaches the network only through the text embedding; the size residual
+    is added to the category's mean size (looked up by id, the one place the id is read). With use_text off the
+    category enters only through that mean size.
+    """
+
+    def __init__(self, cfg: Config, image_encoder: nn.Module | None = None):
+        super().__init__()
+        self.cfg = cfg
+        if image_encoder is None:
+            from .encoder import load_image_encoder
+
+            image_encoder = load_image_encoder(cfg.image_encoder)
+        for p in image_encoder.parameters():
+            p.requires_grad_(False)
+        self.image_encoder = image_encoder.eval()
+        C = cfg.width
+        if cfg.mean_sizes is None:
+            from .categories import mean_sizes
+
+            sizes = torch.as_tensor(mean_sizes(), dtype=torch.float32)
+        else:
+            sizes = torch.as_tensor(cfg.mean_sizes, dtype=torch.float32)
+        _check(
+            sizes.shape == (cfg.n_categories, 3),
+            f"Config.mean_sizes must be (n_categories={cfg.n_categories}, 3) metres, got {tuple(sizes.shape)}",
+        )
+        self.register_buffer("mean_sizes", sizes)
+        self.local = LocalEmbedding(cfg, image_encoder.out_dim)
+        self.text = TextEmbedding(cfg) if cfg.use_text else None
+        self.field = TriplaneField(cfg) if cfg.use_field else None
+        self.group_embed = nn.Parameter(0.02 * torch.randn(4, C))  # planes xy, xz, yz, local tokens
+        self.blocks = nn.ModuleList(AlternatingBlock(cfg) for _ in range(cfg.n_blocks))
+        self.norm = nn.LayerNorm(C)
+        self.gaussians = GaussianDecoder(cfg) if cfg.use_field else None
+        self.nocs_head = NOCSHead(cfg)
+        self.pose_head = PoseHead(cfg)
+
+    def train(self, mode: bool = True) -> LEGAU:
+        super().train(mode)
+        self.image_encoder.eval()  # frozen: its normalisation statistics never switch to training mode
+        return self
+
+    def num_params(self, trainable: bool = True) -> int:
+        """Trainable parameters (trainable=True) or the frozen image encoder's (trainable=False)."""
+        ps = self.parameters() if trainable else self.image_encoder.parameters()
+        return sum(p.numel() for p in ps if p.requires_grad == trainable)
+
+    def forward(self, batch, image_features: torch.Tensor | None = None) -> LEGAUOutput:
+        cfg = self.cfg
+        check_batch(batch, cfg)
+        rgb, points, uv = batch.rgb, batch.points, batch.uv
+        B, _, H, W = rgb.shape
+        R, M = cfg.plane_res, cfg.n_local
+
+        # local embedding: frozen image features at the points' pixels, PointNet on the centred points
+        with torch.no_grad():
+            feats = self.image_encoder(rgb) if image_features is None else image_features
+            img = sample_features(feats, uv, (H, W))  # (B, N, C_img), GUIDE section 3
+        centroid = points.mean(1)  # (B, 3): translation is predicted relative to it
+        p = (points - centroid[:, None]) / cfg.point_scale  # (B, N, 3)
+        local, point_feats, centre_idx, interp = self.local(p, img)
+
+        # token sequence: [plane xy | plane xz | plane yz | local], each group M tokens
+        groups = [local + self.group_embed[3]]
+        if self.field is not None:
+            planes = self.field.tokens(B).view(B, 3, M, -1) + self.group_embed[:3, None]
+            groups.insert(0, planes.flatten(1, 2))
+        x = torch.cat(groups, 1)  # (B, G*M, C)
+        text_tokens, text_vec = self.text(batch.text_emb) if self.text is not None else (None, None)
+        for blk in self.blocks:
+            x = blk(x, len(groups), text_tokens, text_vec)
+        x = self.norm(x)
+        local = x[:, -M:]  # (B, M, C) refined local embedding
+
+        # NOCS and pose
+        point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
+        nocs = self.nocs_head(point_tokens, point_feats)
+        rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
+        out = LEGAUOutput(
+            nocs=nocs,
+            rot6d=rot6d,
+            rotation=rotation_6d_to_matrix(rot6d, y_first=True),
+            translation=centroid + cfg.point_scale * dt,
+            size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
+            local_tokens=local,
+            local_index=centre_idx,
+        )
+        if self.field is not None:
+            out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
+            for k, v in self.gaussians(out.plane_tokens).items():
+                setattr(out, k, v)
+        return out
