@@ -94,8 +94,7 @@ def nocs_loss(
     """
     if pred_nocs.shape != gt_nocs.shape or pred_nocs.ndim != 3 or pred_nocs.shape[-1] != 3:
         raise ValueError(
-            f"pred_nocs and gt_nocs must both be (B, N, 3), got {tuple(pred_nocs.shape)} and "
-            f"{tuple(gt_nocs.shape)}"
+            f"pred_nocs and gt_nocs must both be (B, N, 3), got {tuple(pred_nocs.shape)} and {tuple(gt_nocs.shape)}"
         )
     cone = _check_sym(sym, pred_nocs.shape[0]).to(pred_nocs.device)
     target = gt_nocs
@@ -144,9 +143,7 @@ def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor) -> torch.Tensor:
 def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor) -> torch.Tensor:
     """L1 on the bounding-box side lengths (B, 3), metres: mean over entries. Supervises the size head."""
     if pred_size.shape != gt_size.shape:
-        raise ValueError(
-            f"pred_size and gt_size shapes differ: {tuple(pred_size.shape)} vs {tuple(gt_size.shape)}"
-        )
+        raise ValueError(f"pred_size and gt_size shapes differ: {tuple(pred_size.shape)} vs {tuple(gt_size.shape)}")
     return (pred_size - gt_size).abs().mean()
 
 
@@ -195,9 +192,7 @@ def ssim(
     Images must be at least (2r + 1) pixels on each side.
     """
     if x.shape != y.shape or x.ndim < 3:
-        raise ValueError(
-            f"ssim needs two images of the same shape (..., C, H, W), got {x.shape} and {y.shape}"
-        )
+        raise ValueError(f"ssim needs two images of the same shape (..., C, H, W), got {x.shape} and {y.shape}")
     radius = int(3.5 * sigma + 0.5)
     win = 2 * radius + 1
     H, W = x.shape[-2:]
@@ -320,9 +315,7 @@ class LossWeights:
     feature: float = 0.3  # lambda_f, on 1 - cosine of the features
     # --- options (not weights) ---
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
-    feature_grad_to_geometry: bool = (
-        False  # let the feature loss reach opacity/geometry (see features_geometry)
-    )
+    feature_grad_to_geometry: bool = False  # let the feature loss reach opacity/geometry (see features_geometry)
 
 
 LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature")
@@ -356,6 +349,8 @@ def total_loss(
     }
     total = None
     for name, value in terms.items():
+        if not isinstance(value, torch.Tensor) or value.ndim != 0:
+            raise ValueError(f"loss term {name!r} must be a scalar tensor, got {getattr(value, 'shape', value)}")
         if not math.isfinite(float(value.detach())):
             raise FloatingPointError(f"loss term {name!r} is {float(value.detach())}; check its inputs")
         total = factor[name] * value if total is None else total + factor[name] * value

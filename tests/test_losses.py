@@ -137,10 +137,7 @@ def test_rotation_loss_hand_and_y_cone_uses_y_column_only():
     b = L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R), ["y-cone"] * 3)
     assert float(a) == pytest.approx(float(b), rel=1e-12)
     c = L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R_spun), ["none"] * 3)
-    assert (
-        abs(float(c) - float(L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R), ["none"] * 3)))
-        > 1e-3
-    )
+    assert abs(float(c) - float(L.rotation_loss(torch.from_numpy(pred6), torch.from_numpy(R), ["none"] * 3))) > 1e-3
     # matrices are accepted and the true rotation costs 0
     assert float(L.rotation_loss(torch.from_numpy(R), torch.from_numpy(R), ["none"] * 3)) < 1e-15
 
@@ -174,9 +171,7 @@ def test_ssim_equals_scikit_image(shape):
             x, y, gaussian_weights=True, sigma=1.5, use_sample_covariance=False, data_range=1, channel_axis=-1
         )
         ours64 = L.ssim(torch.from_numpy(x).permute(2, 0, 1), torch.from_numpy(y).permute(2, 0, 1))
-        ours32 = L.ssim(
-            torch.from_numpy(x).permute(2, 0, 1).float(), torch.from_numpy(y).permute(2, 0, 1).float()
-        )
+        ours32 = L.ssim(torch.from_numpy(x).permute(2, 0, 1).float(), torch.from_numpy(y).permute(2, 0, 1).float())
         assert abs(float(ours64) - ref) < 1e-10
         assert abs(float(ours32) - ref) < 1e-4
 
@@ -316,5 +311,7 @@ def test_total_loss_hand_sum_and_errors():
         L.total_loss({"nocs": torch.tensor(1.0), "ssim": torch.tensor(1.0)})
     with pytest.raises(FloatingPointError, match="rot"):
         L.total_loss({"rot": torch.tensor(math.nan)})
+    with pytest.raises(ValueError, match="scalar"):
+        L.total_loss({"nocs": torch.ones(3)})
     with pytest.raises(ValueError, match="at least one"):
         L.total_loss({})
