@@ -238,12 +238,10 @@ def make_sample(mesh, category: str, rng: np.random.Generator, cfg: DataConfig) 
         replace = len(vis_idx) < cfg.n_points
         pix = rng.choice(vis_idx, cfg.n_points, replace=replace)
         handle_visible = True
-        if category == "mug":
-            names = list(mesh.metadata.get("part_names", []))
-            face_part = np.asarray(mesh.metadata["face_part"])
-            handle_faces = face_part == names.index("handle")
-            seen = r["face"][visible]
-            handle_visible = bool(handle_faces[seen].sum() >= cfg.handle_min_pixels)
+        names = list(mesh.metadata.get("part_names", []))
+        if category == "mug" and "handle" in names:  # a user's mug (load_mesh) has no labelled handle: "none"
+            handle_faces = np.asarray(mesh.metadata["face_part"]) == names.index("handle")
+            handle_visible = bool(handle_faces[r["face"][visible]].sum() >= cfg.handle_min_pixels)
         return {
             "rgb": np.round(rgb * 255).astype(np.uint8),
             "depth": np.round(np.clip(depth, 0, None) / DEPTH_UNIT).clip(0, 65535).astype(np.uint16),

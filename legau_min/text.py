@@ -64,7 +64,12 @@ def load_text_embeddings(path: str | None = None) -> dict:
         )
     with np.load(path, allow_pickle=False) as f:
         d = {k: f[k] for k in f.files}
-    return {"names": [str(n) for n in d["names"]], "prompts": d["prompts"], "emb": d["emb"], "model": str(d["model"])}
+    return {
+        "names": [str(n) for n in d["names"]],
+        "prompts": d["prompts"],
+        "emb": d["emb"],
+        "model": str(d["model"]),
+    }
 
 
 def text_embedding(name: str, path: str | None = None) -> np.ndarray:
@@ -100,7 +105,13 @@ def make_text_main(argv=None) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     tmp = out.with_name(out.name + ".tmp.npz")
-    np.savez(tmp, names=np.array(VOCABULARY), prompts=prompts, emb=emb.astype(np.float32), model=np.array(TEXT_MODEL))
+    np.savez(
+        tmp,
+        names=np.array(VOCABULARY),
+        prompts=prompts,
+        emb=emb.astype(np.float32),
+        model=np.array(TEXT_MODEL),
+    )
     os.replace(tmp, out)
     print(f"wrote {out}: {len(VOCABULARY)} names x {prompts.shape[1]} prompts x {emb.shape[-1]} dims ({TEXT_MODEL})")
     return 0

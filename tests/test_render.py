@@ -138,7 +138,12 @@ def test_behind_camera_or_off_image_is_empty():
 )
 def test_bad_input(kwargs, match):
     args = dict(
-        mesh=_scene_mesh(), R=np.eye(3), t=np.array([0, 0, 2.0]), K=intrinsics(50.0, 50, 16, 16), width=32, height=32
+        mesh=_scene_mesh(),
+        R=np.eye(3),
+        t=np.array([0, 0, 2.0]),
+        K=intrinsics(50.0, 50, 16, 16),
+        width=32,
+        height=32,
     )
     args.update(kwargs)
     with pytest.raises(ValueError, match=match):
