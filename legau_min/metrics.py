@@ -196,19 +196,28 @@ def _box_faces(R: np.ndarray, t: np.ndarray, s: np.ndarray) -> list[tuple[np.nda
     return faces
 
 
+def _cross(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """a x b over the last axis; np.cross's generality costs ~20 us a call, which the clipping loop feels."""
+    return np.stack(
+        [
+            a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1],
+            a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+            a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0],
+        ],
+        -1,
+    )
+
+
 def _order_polygon(points: np.ndarray, n: np.ndarray) -> np.ndarray:
     """Points (k, 3) of a convex polygon in the plane with normal n, deduplicated and in cyclic order."""
-    keep = [points[0]]
-    for p in points[1:]:
-        if all(np.linalg.norm(p - q) > _TOL for q in keep):
-            keep.append(p)
-    pts = np.array(keep)
+    close = np.abs(points[:, None] - points[None]).max(-1) <= _TOL  # (k, k)
+    pts = points[~np.tril(close, -1).any(1)]  # drop a point equal to an earlier one
     if len(pts) < 3:
         return pts
     rel = pts - pts.mean(0)
     u = rel[np.argmax(np.linalg.norm(rel, axis=1))]
     u = u / np.linalg.norm(u)
-    w = np.cross(n, u)
+    w = _cross(n, u)
     return pts[np.argsort(np.arctan2(rel @ w, rel @ u))]
 
 
@@ -252,7 +261,7 @@ def _polyhedron_volume(faces) -> float:
     vol = 0.0
     for n, d, P in faces:
         rel = P - P.mean(0)
-        area = 0.5 * abs(np.cross(rel, np.roll(rel, -1, axis=0)).sum(0) @ n)
+        area = 0.5 * abs(_cross(rel, np.roll(rel, -1, axis=0)).sum(0) @ n)
         vol += area * max(d - float(n @ c), 0.0) / 3
     return vol
 
