@@ -168,3 +168,14 @@ def test_bad_input(tmp_path):
     cfg = data.DataConfig(min_visible=64 * 64 + 1)  # more visible pixels than the crop has
     with pytest.raises(RuntimeError, match="could not place a visible"):
         data.make_sample(make_object("can", 0), "can", np.random.default_rng(0), cfg)
+
+
+def test_user_mesh_without_handle_label(tmp_path):
+    """A mug loaded from a file has no labelled handle: it samples fine and counts as handle-visible ("none")."""
+    from legau_min.shapes import load_mesh
+
+    path = tmp_path / "mug.ply"
+    make_object("mug", 2).export(path)
+    mesh = load_mesh(path, "mug", up="y", front="x")
+    rec = data.make_sample(mesh, "mug", np.random.default_rng(0), data.DataConfig())
+    assert rec["handle_visible"] and rec["mask"].sum() >= data.DataConfig().min_visible
