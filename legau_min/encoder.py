@@ -2,7 +2,7 @@
 
 The paper reads dense DINOv2-S patch features (384-d, patch 14) from the RGB crop twice: as the image half
 of the local embedding, and (PCA-reduced) as the target of the Gaussians' feature loss. DINOv2 weights
-cannot be downloaded here, so by default we use `ConvEncoder`, a ~170k-parameter CNN pretrained once on the
+cannot be downloaded here, so by default we use `ConvEncoder`, a 166k-parameter CNN pretrained once on the
 synthetic renders (to predict the visible mask, the NOCS and the category from RGB, with small heads that
 are discarded afterwards), frozen, and shipped with a fixed PCA in `data_samples/image_encoder.pt`. A real
 DINOv2 from a local weight file drops in through `DinoV2Encoder`, which fills the same interface.
@@ -32,13 +32,21 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
+from .categories import CATEGORY_NAMES
+
 ENCODER_PATH = Path(__file__).resolve().parent.parent / "data_samples" / "image_encoder.pt"
 FILE_FORMAT = "legau_min.image_encoder"
 FILE_VERSION = 1  # bump when the architecture or the file layout changes: old files then fail to load
-REBUILD = (
-    "rebuild it with: python -m legau_min make-data --out /tmp/enc_data ... && "
-    "python -m legau_min train-encoder --data /tmp/enc_data --out data_samples/image_encoder.pt"
+DATA_RECIPE = (
+    "python -m legau_min make-data --out /tmp/enc_data --instances-per-category 20 --samples-per-instance 20 "
+    "--val-instances-per-category 6 --val-samples-per-instance 20 --seed 0"
 )
+TRAIN_RECIPE = (
+    "python -m legau_min train-encoder --data /tmp/enc_data --out data_samples/image_encoder.pt "
+    "--steps 1200 --seed 0 --threads 1 --probe"
+)
+"""How the shipped data_samples/image_encoder.pt was made (about 9 minutes on one loaded CPU thread)."""
+REBUILD = f"rebuild it with: {DATA_RECIPE} && {TRAIN_RECIPE}"
 
 
 # --- the encoder -----------------------------------------------------------------------------------
@@ -273,6 +281,20 @@ def feature_targets(encoder: nn.Module, pca: FeaturePCA, rgb: torch.Tensor, out_
 # --- saving and loading ----------------------------------------------------------------------------
 
 
+def _plain(x):
+    """meta as plain Python (dict, list, str, int, float, bool, None), which torch.load(weights_only=True)
+    reads back; anything else (e.g. a TorchVersion) becomes its str."""
+    if isinstance(x, dict):
+        return {str(k): _plain(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_plain(v) for v in x]
+    if isinstance(x, torch.Tensor):
+        return x.tolist()
+    if x is None or type(x) in (str, int, float, bool):
+        return x
+    return str(x)
+
+
 def save_image_encoder(path, encoder: ConvEncoder, pca: FeaturePCA, meta: dict | None = None) -> None:
     """Write encoder + PCA + config + version to `path` atomically (temp file in the same folder, os.replace)."""
     path = Path(path)
@@ -283,12 +305,15 @@ def save_image_encoder(path, encoder: ConvEncoder, pca: FeaturePCA, meta: dict |
         "config": asdict(encoder.cfg),
         "state_dict": {k: v.detach().cpu().clone() for k, v in encoder.state_dict().items()},
         "pca": {"mean": pca.mean.cpu(), "components": pca.components.cpu(), "explained": pca.explained.cpu()},
-        "meta": dict(meta or {}),
+        "meta": _plain(dict(meta or {})),
     }
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     try:
         with os.fdopen(fd, "wb") as f:
             torch.save(blob, f)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private (0600); a shipped file should be readable
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -362,7 +387,7 @@ def encoder_meta(path=None) -> dict:
 
 @dataclass
 class PretrainConfig:
-    steps: int = 800  # optimisation steps
+    steps: int = 1200  # optimisation steps
     batch: int = 32  # samples per step
     lr: float = 2e-3  # AdamW peak learning rate; linear warm-up over 5% of the steps, cosine decay to 5%
     weight_decay: float = 1e-4  # AdamW weight decay
@@ -602,8 +627,6 @@ def train_main(argv=None) -> int:
     """`python -m legau_min train-encoder`: pretrain the ConvEncoder on a make-data folder, fit the PCA, save."""
     import argparse
 
-    from .categories import CATEGORY_NAMES
-
     d = PretrainConfig()
     ap = argparse.ArgumentParser(prog="python -m legau_min train-encoder", description=train_main.__doc__)
     ap.add_argument("--data", required=True, help="a folder written by `python -m legau_min make-data`")
@@ -624,7 +647,7 @@ def train_main(argv=None) -> int:
     data = load_split(a.data, "train", a.max_samples)
     print(f"training on {len(data['rgb'])} samples of {a.data}/train, {cfg.steps} steps, {a.threads} thread(s)")
     t0 = time.perf_counter()
-    encoder, history = pretrain(data, cfg, len(CATEGORY_NAMES))
+    encoder, history = pretrain(data, cfg, len(CATEGORY_NAMES), log=lambda m: print(m, flush=True))
     train_s = time.perf_counter() - t0
     feats = encode_all(encoder, data["rgb"])
     pca = fit_pca_on_masked(feats, data["mask"], cfg.pca_dim, cfg.pca_pixels, cfg.seed)
@@ -632,7 +655,7 @@ def train_main(argv=None) -> int:
     cfg_dict = asdict(cfg)
     meta = {"data": str(a.data), "n_train": len(data["rgb"]), "train_seconds": round(train_s, 1), "threads": a.threads}
     meta.update({"pretrain": {k: v for k, v in cfg_dict.items() if k != "encoder"}, "history": history})
-    meta["torch"] = torch.__version__
+    meta["torch"] = str(torch.__version__)
     if a.probe:
         meta["probe"] = run_probe(encoder, a.data, seed=a.seed)
     save_image_encoder(a.out, freeze(encoder), pca, meta)
@@ -643,7 +666,6 @@ def train_main(argv=None) -> int:
 def run_probe(encoder, data_dir, seed: int = 0, max_samples: int | None = None, log=print) -> dict:
     """Linear probes of `encoder` and of a random-init frozen ConvEncoder (seed `seed`), trained on the
     data's train split and scored on its val split (held-out instances); prints and returns both."""
-    from .categories import CATEGORY_NAMES
 
     train, test = load_split(data_dir, "train", max_samples), load_split(data_dir, "val", max_samples)
     out = {}
@@ -659,6 +681,19 @@ def run_probe(encoder, data_dir, seed: int = 0, max_samples: int | None = None, 
     return out
 
 
+@torch.no_grad()
+def bench_forward(encoder: nn.Module, batch: int = 16, size: int = 64, repeats: int = 10) -> float:
+    """Median wall time in milliseconds of one frozen forward pass at (batch, 3, size, size) (after a warm-up)."""
+    x = torch.rand(batch, 3, size, size, generator=torch.Generator().manual_seed(0))
+    encoder(x)
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        encoder(x)
+        times.append(time.perf_counter() - t0)
+    return 1e3 * sorted(times)[len(times) // 2]
+
+
 def probe_main(argv=None) -> int:
     """`python -m legau_min probe-encoder`: linear probe of the shipped (or given) encoder vs a random one."""
     import argparse
@@ -671,5 +706,10 @@ def probe_main(argv=None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
-    run_probe(load_image_encoder(a.encoder), a.data, seed=a.seed, max_samples=a.max_samples)
+    enc = load_image_encoder(a.encoder)
+    n_par = sum(p.numel() for p in enc.parameters())
+    ms = bench_forward(enc)
+    print(f"encoder: {n_par} parameters, C_img {enc.out_dim}; forward at batch 16, 64 x 64: {ms:.1f} ms "
+          f"(median of 10, {torch.get_num_threads()} thread(s))")  # fmt: skip
+    run_probe(enc, a.data, seed=a.seed, max_samples=a.max_samples)
     return 0

@@ -15,10 +15,13 @@ from legau_min.encoder import (
     EncoderConfig,
     FeaturePCA,
     PretrainConfig,
+    encoder_meta,
     feature_targets,
+    fit_pca_on_masked,
     linear_probe,
     load_feature_pca,
     load_image_encoder,
+    load_split,
     masked_pool,
     pretrain,
     probe_inputs,
@@ -108,7 +111,7 @@ def test_save_load_round_trip_and_errors(tmp_path):
     enc = load_image_encoder("random", seed=3)
     pca = _pca_of(enc)
     path = tmp_path / "enc.pt"
-    save_image_encoder(path, enc, pca, {"steps": 7})
+    save_image_encoder(path, enc, pca, {"steps": 7, "torch": torch.__version__, "loss": torch.tensor([0.5])})
     assert [p.name for p in tmp_path.iterdir()] == ["enc.pt"]  # the temp file was renamed away
     enc2, pca2 = load_image_encoder(path), load_feature_pca(path)
     x = torch.rand(2, 3, 32, 32)
@@ -116,6 +119,7 @@ def test_save_load_round_trip_and_errors(tmp_path):
         torch.testing.assert_close(enc2(x), enc(x), atol=0, rtol=0)
     torch.testing.assert_close(pca2.components, pca.components, atol=0, rtol=0)
     assert not enc2.training and not any(p.requires_grad for p in enc2.parameters())
+    assert encoder_meta(path) == {"steps": 7, "torch": str(torch.__version__), "loss": [0.5]}
 
     with pytest.raises(FileNotFoundError, match=r"missing\.pt.*train-encoder"):
         load_image_encoder(tmp_path / "missing.pt")
@@ -315,3 +319,32 @@ def test_probe_inputs_shapes():
     p = probe_inputs(enc, data, points_per_sample=16)
     assert p["x_pix"].shape == (6 * 16, enc.out_dim) and p["nocs"].shape == (96, 3)
     assert p["x_obj"].shape == (6, enc.out_dim) and p["sym_pix"].shape == (96,)
+
+
+def test_pca_is_fitted_on_object_cells_only():
+    # Object cells vary along channel 0, background cells (much more) along channel 1: the masked PCA must
+    # pick channel 0 first, an unmasked one would pick channel 1.
+    g = torch.Generator().manual_seed(9)
+    feats = torch.zeros(4, 3, 4, 4)
+    mask = torch.zeros(4, 1, 16, 16, dtype=torch.bool)
+    mask[:, :, :8, :] = True  # the top two rows of cells are object
+    feats[:, 0, :2] = torch.randn(4, 2, 4, generator=g)
+    feats[:, 1, 2:] = 10 * torch.randn(4, 2, 4, generator=g)
+    pca = fit_pca_on_masked(feats, mask, n_components=1, n_pixels=1000, seed=0)
+    torch.testing.assert_close(pca.components[0], torch.tensor([1.0, 0.0, 0.0]))
+
+
+def test_load_split_matches_the_dataset_rows(tmp_path):
+    from legau_min.data import DataConfig, LegauDataset, make_dataset
+
+    cfg = DataConfig(sup_views=1, sup_res=8, n_points=32)
+    make_dataset(tmp_path / "d", ["mug", "bowl"], 1, 3, 1, 2, cfg, seed=0, progress=False)
+    data = load_split(tmp_path / "d", "val")
+    ds = LegauDataset(tmp_path / "d", "val")
+    assert len(data["rgb"]) == len(ds) == 4
+    for i in range(len(ds)):
+        row = ds[i]
+        assert torch.equal(data["rgb"][i].float() / 255, row["rgb"])
+        assert torch.equal(data["mask"][i], row["mask"]) and torch.equal(data["uv"][i], row["uv"])
+        assert torch.equal(data["nocs"][i], row["nocs"]) and data["category"][i] == row["category_id"]
+        assert bool(data["symmetric"][i]) == (row["sym"] == "y-cone")
