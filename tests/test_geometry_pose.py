@@ -247,9 +247,7 @@ def test_ransac_is_seeded_and_takes_torch():
     b = ransac_umeyama(nocs - 0.5, pts, seed=3)
     for u, v in zip(a, b):
         np.testing.assert_array_equal(u, v)
-    c = ransac_umeyama(
-        torch.tensor(nocs - 0.5, dtype=torch.float32), torch.tensor(pts, dtype=torch.float32), seed=3
-    )
+    c = ransac_umeyama(torch.tensor(nocs - 0.5, dtype=torch.float32), torch.tensor(pts, dtype=torch.float32), seed=3)
     assert c[1].dtype == torch.float32 and c[3].dtype == torch.bool
     np.testing.assert_allclose(c[1].numpy(), a[1], atol=1e-4)
     with pytest.raises(ValueError, match="inliers"):
