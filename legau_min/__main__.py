@@ -21,6 +21,10 @@ COMMANDS = {
     "train-encoder": ("legau_min.encoder", "train_main", "pretrain the frozen image encoder and its PCA"),
     "probe-encoder": ("legau_min.encoder", "probe_main", "linear probe: trained vs random frozen encoder"),
     "bench-shapes": ("legau_min.shapes", "bench_main", "make_object time and face counts per category"),
+    "train": ("legau_min.train", "main", "train LEGAU (AdamW, cosine, checkpoints, validation, --resume)"),
+    "bench-train": ("legau_min.train", "bench_main", "time a whole training step and its phases"),
+    "eval": ("legau_min.evaluate", "main", "pose and shape metrics of a checkpoint on held-out data"),
+    "predict": ("legau_min.predict", "main", "pose, size, NOCS and Gaussians for one RGB-D crop"),
 }
 
 

@@ -1,0 +1,733 @@
+"""Training LEGAU on a CPU: `python -m legau_min train` and `python -m legau_min bench-train`.
+
+Reading order (nanoGPT's train.py, with a real command line):
+    1. TrainConfig              every knob, with a comment
+    2. checkpoints              save (atomic), load (with clear errors for a stale, foreign or truncated file)
+    3. TrainData                the dataset plus the frozen encoder's cached image features and feature targets
+    4. the step                 the NOCS and pose losses on the whole batch, the rendered losses on a subset
+    5. train                    AdamW, warm-up + cosine, clipping, progress bar, JSON-lines log, validation,
+                                last/best checkpoints, Ctrl-C saves, exact --resume, the curves PNG
+    6. bench-train              the step time and what dominates it
+
+Choices the paper leaves open (or that a CPU forces), decided here:
+- Rendered losses on a subset. Every sample gets the NOCS and pose losses; only the first
+  `render_objects` samples of each (randomly drawn) batch are splatted, each from `render_views` of its
+  instance's supervision views drawn at random (the paper samples 4 of 42 views of every object).
+- The feature loss reaches the Gaussians' geometry and opacity (gsplat's behaviour, one splat of
+  [rgb, features] per view) unless `LossWeights.feature_grad_to_geometry` is False, which costs a second
+  splat with detached geometry (Feature 3DGS's behaviour); the default here is True because the second splat
+  would nearly double the step (see `bench-train`).
+- Translation and size losses are L1 in canonical units (metres divided by the object's diagonal): in metres
+  a 1 cm error of a 15 cm mug would cost 0.01 and the pose terms would barely move the network.
+- Feature-loss targets: the frozen image encoder's features of every supervision view, reduced by its
+  shipped PCA and resized to the supervision resolution, computed once per instance. The encoder's features
+  of the observed crops (the model's input) are computed once per sample too. Both are cached beside the
+  dataset as fp16 .npy files keyed by a hash of the encoder and PCA weights (so a retrained encoder never
+  reads a stale cache), or only in memory for the shipped data_samples/ set (kept within its size budget).
+- Every random choice of step s (which samples, which views) comes from np.random.default_rng([seed, s]),
+  and the model has no dropout, so `--resume` needs only the weights, the optimizer state and the step.
+- The shipped checkpoint is `last.pt`, not `best.pt`: validation runs on held-out instances, and picking
+  the best of several validations would select on the split the results are reported on.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import math
+import os
+import signal
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, fields
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from .data import SAMPLES_DIR, LegauDataset
+from .losses import LossWeights, depth_loss, feature_loss, nocs_loss, rgb_losses, rotation_loss, total_loss
+from .model import LEGAU, Config
+
+# --------------------------------------------------------------------------------------------------
+# 1. TrainConfig
+# --------------------------------------------------------------------------------------------------
+
+PRESETS = {"tiny": Config.tiny, "small": Config.small, "paper": Config.paper}
+
+
+@dataclass
+class TrainConfig:
+    config: str = "small"  # model preset: tiny | small | paper (Config.<name>())
+    data: str = str(SAMPLES_DIR)  # dataset root holding train/ and val/ (make-data writes one)
+    out: str = "runs/small"  # run folder: last.pt, best.pt, log.jsonl, curves.png
+    encoder: str | None = None  # frozen image encoder + PCA file; None = data_samples/image_encoder.pt
+    steps: int = 2000  # optimiser steps
+    batch_size: int = 16  # samples per step (every sample gets the NOCS and pose losses)
+    lr: float = 1e-3  # peak AdamW learning rate (the paper's 2e-4 is for batch 64 and 200k steps)
+    weight_decay: float = 0.01  # AdamW decoupled weight decay, on matrices only (not norms, biases, planes)
+    warmup: int = 100  # linear warm-up steps, then cosine decay to min_lr_ratio * lr at `steps`
+    min_lr_ratio: float = 0.05  # final learning rate as a fraction of lr
+    grad_clip: float = 1.0  # clip the global gradient norm to this (0 = off)
+    seed: int = 0  # model initialisation and every per-step random choice
+    threads: int = 1  # torch intra-op threads (on a loaded 2-core machine 1 is often faster than 2)
+    render_objects: int = 4  # samples of each batch whose Gaussians are splatted (0 = no rendered losses)
+    render_views: int = 2  # supervision views rendered per splatted sample
+    val_every: int = 250  # validate on held-out instances every this many steps (0 = only at the end)
+    val_samples: int = 240  # held-out samples per validation (evenly spaced over the val split)
+    log_every: int = 10  # write a JSON line (and refresh the bar) every this many steps
+    ckpt_every: int = 100  # write last.pt every this many steps
+    cache: bool = True  # write the feature caches beside the dataset (never for the shipped data_samples)
+    progress: bool = True  # tqdm progress bar
+    weights: LossWeights = field(default_factory=lambda: LossWeights(feature_grad_to_geometry=True))  # loss weights
+    model: dict = field(default_factory=dict)  # overrides of the preset's Config fields, e.g. {"width": 96}
+
+    def model_config(self, feature_dim: int | None = None) -> Config:
+        """The model Config: the preset, then `model` overrides, with the encoder file and PCA width."""
+        if self.config not in PRESETS:
+            raise ValueError(f"unknown model preset {self.config!r}; choose one of {', '.join(PRESETS)}")
+        kw = dict(self.model)
+        kw.setdefault("image_encoder", self.encoder)
+        if feature_dim is not None:
+            kw.setdefault("feature_dim", feature_dim)
+        return PRESETS[self.config](**kw)
+
+
+def lr_at(step: int, tc: TrainConfig) -> float:
+    """Learning rate of step `step` (0-based): linear warm-up over `warmup` steps, then cosine to the floor."""
+    if step < tc.warmup:
+        return tc.lr * (step + 1) / tc.warmup
+    progress = min(1.0, (step - tc.warmup) / max(1, tc.steps - tc.warmup))
+    return tc.lr * (tc.min_lr_ratio + (1 - tc.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. Checkpoints
+# --------------------------------------------------------------------------------------------------
+
+CKPT_FORMAT = "legau_min.checkpoint"
+CKPT_VERSION = 1  # bump when the file layout changes: older files then fail to load with a clear message
+SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"
+
+
+def _config_to_dict(cfg) -> dict:
+    return asdict(cfg)
+
+
+def _config_from_dict(cls, d: dict, what: str, path):
+    """Rebuild a dataclass from its saved dict (lists back to tuples); a clear error for unknown fields."""
+    known = {f.name for f in fields(cls)}
+    unknown = sorted(set(d) - known)
+    if unknown:
+        raise RuntimeError(
+            f"{path}: its {what} has fields {unknown} that this code's {cls.__name__} does not know: it was "
+            "written by another version of legau_min; retrain it or use the matching code"
+        )
+
+    def tup(v):
+        return tuple(tup(x) for x in v) if isinstance(v, list) else v
+
+    return cls(**{k: tup(v) for k, v in d.items()})
+
+
+def save_checkpoint(path, model: LEGAU, step: int, tc: TrainConfig | None = None, optimizer=None, **extra) -> None:
+    """Write the model (and optionally the optimiser) atomically: a temp file in the same folder, os.replace.
+
+    The file holds the format tag and version, the model Config (with its mean sizes filled in, so loading
+    needs no shape code), the image encoder's config, the full state dict (the frozen encoder's weights
+    included, so the file is self-contained), the step, the TrainConfig, and `extra` (e.g. elapsed time).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    cfg = model.cfg
+    cfg_d = _config_to_dict(cfg)
+    cfg_d["mean_sizes"] = [list(map(float, r)) for r in model.mean_sizes.tolist()]
+    enc_cfg = getattr(model.image_encoder, "cfg", None)
+    blob = {
+        "format": CKPT_FORMAT,
+        "version": CKPT_VERSION,
+        "model_config": cfg_d,
+        "encoder_config": asdict(enc_cfg) if enc_cfg is not None else None,
+        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
+        "step": int(step),
+        "train_config": asdict(tc) if tc is not None else None,
+        "optimizer": optimizer.state_dict() if optimizer is not None else None,
+        "torch": str(torch.__version__),
+        **extra,
+    }
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(blob, f)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        raise
+
+
+def read_checkpoint(path) -> dict:
+    """The raw checkpoint dict, after checking that it is a complete legau_min checkpoint of this version."""
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(
+            f"checkpoint not found: {path}; train one with `python -m legau_min train --out runs/NAME` "
+            f"(the shipped one is {SHIPPED_CHECKPOINT})"
+        )
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # truncated zip, another kind of file, ...
+        raise RuntimeError(
+            f"cannot read checkpoint {path}: truncated or not a torch file ({type(e).__name__}: {str(e)[:200]}); "
+            "re-copy it or retrain"
+        ) from e
+    if not isinstance(blob, dict) or blob.get("format") != CKPT_FORMAT:
+        raise RuntimeError(f"{path} is not a legau_min checkpoint (no '{CKPT_FORMAT}' tag)")
+    if blob.get("version") != CKPT_VERSION:
+        raise RuntimeError(
+            f"{path} is a checkpoint of file version {blob.get('version')}; this code reads version "
+            f"{CKPT_VERSION}; retrain it with this code"
+        )
+    for key in ("model_config", "state_dict", "step"):
+        if key not in blob:
+            raise RuntimeError(f"{path} lacks '{key}': an incomplete checkpoint")
+    return blob
+
+
+def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, dict]:
+    """Build the model a checkpoint describes and load its weights -> (model in eval mode, the raw dict).
+
+    expect_config: if given, every field must match the file's config, else a ValueError lists the fields
+    that differ (e.g. resuming a `tiny` run with `--config small`).
+    """
+    from .encoder import ConvEncoder, EncoderConfig, freeze
+
+    blob = read_checkpoint(path)
+    cfg = _config_from_dict(Config, blob["model_config"], "model config", path)
+    if expect_config is not None:
+        mine, theirs = asdict(expect_config), asdict(cfg)
+        diff = [k for k in mine if k != "mean_sizes" and _norm(mine[k]) != _norm(theirs[k])]
+        if diff:
+            detail = ", ".join(f"{k}: file {theirs[k]!r} vs requested {mine[k]!r}" for k in diff)
+            raise ValueError(f"{path} was trained with another model config ({detail}); use a new --out")
+    enc = None
+    if blob.get("encoder_config") is not None:
+        enc = freeze(ConvEncoder(_config_from_dict(EncoderConfig, blob["encoder_config"], "encoder config", path)))
+    model = LEGAU(cfg, image_encoder=enc)
+    try:
+        model.load_state_dict(blob["state_dict"])
+    except RuntimeError as e:
+        raise RuntimeError(
+            f"{path}: its weights do not fit the model its config describes (written by another version of "
+            f"model.py?); retrain it. Details: {str(e)[:400]}"
+        ) from e
+    return model.eval(), blob
+
+
+def _norm(v):
+    return tuple(_norm(x) for x in v) if isinstance(v, (list, tuple)) else v
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. TrainData: the dataset plus the frozen encoder's cached features
+# --------------------------------------------------------------------------------------------------
+
+
+def _encoder_key(encoder, pca) -> str:
+    """A short hash of the encoder's and PCA's weights: the cache files' name, so stale caches are never read."""
+    h = hashlib.sha1()
+    for t in list(encoder.state_dict().values()) + [pca.mean, pca.components]:
+        h.update(t.detach().cpu().float().contiguous().numpy().tobytes())
+    return h.hexdigest()[:12]
+
+
+def _save_npy_atomic(path: Path, arr: np.ndarray) -> None:
+    tmp = path.with_name(path.name + ".tmp.npy")
+    np.save(tmp, arr)
+    os.replace(tmp, path)
+
+
+class TrainData:
+    """One split of a dataset with the frozen encoder's outputs, cached.
+
+    batch(indices) -> (Batch, image_features (B, C_img, H/4, W/4) float32, feature targets (B, V, C_f, h, w)
+    float32). Targets are per instance (computed from the instance's supervision views), image features per
+    sample. Both are fp16 in memory (and on disk when `cache` is set and the dataset is not the shipped one).
+    """
+
+    def __init__(self, root, split: str, encoder, pca, cache: bool = True, chunk: int = 64):
+        self.ds = LegauDataset(root, split)
+        self.encoder, self.pca = encoder, pca
+        write = cache and Path(root).resolve() != SAMPLES_DIR.resolve()
+        key = _encoder_key(encoder, pca)
+        self.targets = torch.from_numpy(self._cached(f"feature_targets_{key}.npy", self._make_targets, write, chunk))
+        self.feats = self._cached(f"image_features_{key}.npy", self._make_features, write, chunk)
+
+    def _cached(self, name: str, make, write: bool, chunk: int) -> np.ndarray:
+        path = self.ds.root / name
+        if path.exists():
+            return np.load(path, mmap_mode="r")
+        arr = make(chunk)
+        if write:
+            try:
+                _save_npy_atomic(path, arr)
+                return np.load(path, mmap_mode="r")
+            except OSError:
+                pass  # a read-only dataset folder: keep the in-memory copy
+        return arr
+
+    @torch.no_grad()
+    def _make_targets(self, chunk: int) -> np.ndarray:
+        """(I, V, C_f, h, w) fp16: PCA(encoder(view)) of every supervision view, resized to the view size."""
+        from .encoder import feature_targets
+
+        rgb = self.ds.instances["sup_rgb"]  # (I, V, h, w, 3) uint8
+        I, V, h, w, _ = rgb.shape
+        flat = torch.from_numpy(rgb.reshape(I * V, h, w, 3)).permute(0, 3, 1, 2).float() / 255
+        out = [
+            feature_targets(self.encoder, self.pca, flat[i : i + chunk], out_hw=(h, w))
+            for i in range(0, len(flat), chunk)
+        ]
+        return torch.cat(out).reshape(I, V, -1, h, w).half().numpy()
+
+    @torch.no_grad()
+    def _make_features(self, chunk: int) -> np.ndarray:
+        """(n, C_img, H/4, W/4) fp16: the frozen encoder's features of every observed crop."""
+        rgb = self.ds.arrays["rgb"]  # (n, H, W, 3) uint8, memory-mapped
+        out = []
+        for i in range(0, len(rgb), chunk):
+            x = torch.from_numpy(np.array(rgb[i : i + chunk])).permute(0, 3, 1, 2).float() / 255
+            out.append(self.encoder(x).half())
+        return torch.cat(out).numpy()
+
+    def __len__(self) -> int:
+        return len(self.ds)
+
+    def batch(self, indices):
+        idx = np.asarray(indices, dtype=np.int64)
+        b = self.ds.batch(idx)
+        feats = torch.from_numpy(np.ascontiguousarray(self.feats[idx])).float()
+        return b, feats, self.targets[b.instance_id].float()
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. The step
+# --------------------------------------------------------------------------------------------------
+
+
+def step_choices(step: int, tc: TrainConfig, n_samples: int, n_views: int) -> tuple[np.ndarray, np.ndarray]:
+    """Step `step`'s random choices: batch indices (B,) without replacement and views (S, render_views)."""
+    rng = np.random.default_rng([tc.seed, step])
+    B = min(tc.batch_size, n_samples)
+    idx = rng.choice(n_samples, B, replace=False)
+    S = min(tc.render_objects, B)
+    views = np.stack([rng.choice(n_views, min(tc.render_views, n_views), replace=False) for _ in range(S)])
+    return idx, views.reshape(S, -1)
+
+
+def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels: str = "rgb+feat",
+                     detach_feature_geometry: bool = False):  # fmt: skip
+    """Splat the canonical Gaussians of batch rows `rows` (S,) from S x Vr views in one batched call.
+
+    out: LEGAUOutput; viewmats (S, Vr, 4, 4), Ks (S, Vr, 3, 3). Returns dict rgb (S, Vr, 3, h, w), depth
+    (S, Vr, 1, h, w) expected depth, alpha (S, Vr, 1, h, w) and, if the model has features, feat
+    (S, Vr, C_f, h, w). With detach_feature_geometry the features are splatted in a second call with
+    detached geometry (the feature loss then trains only the feature channels).
+    """
+    from .splat import rasterize
+
+    S, Vr = viewmats.shape[:2]
+
+    def rep(x):  # (B, K, ...) -> rows, repeated per view: (S * Vr, K, ...)
+        x = x[rows]
+        return x[:, None].expand(S, Vr, *x.shape[1:]).reshape(S * Vr, *x.shape[1:])
+
+    geom = [rep(out.means), rep(out.quats), rep(out.scales), rep(out.opacities)]
+    cols = rep(out.colors)
+    has_feat = out.features is not None and channels == "rgb+feat"
+    if has_feat and not detach_feature_geometry:
+        cols = torch.cat([cols, rep(out.features)], -1)
+    vm, K = viewmats.reshape(S * Vr, 4, 4), Ks.reshape(S * Vr, 3, 3)
+    r = rasterize(*geom, cols, vm, K, width, height)
+
+    def img(x):  # (S * Vr, h, w, C) -> (S, Vr, C, h, w)
+        return x.reshape(S, Vr, height, width, -1).permute(0, 1, 4, 2, 3)
+
+    color = img(r.color)
+    res = {"rgb": color[:, :, :3], "depth": img(r.depth[..., None]), "alpha": img(r.alpha[..., None])}
+    if has_feat:
+        if detach_feature_geometry:
+            rf = rasterize(*[g.detach() for g in geom], rep(out.features), vm, K, width, height)
+            res["feat"] = img(rf.color)
+        else:
+            res["feat"] = color[:, :, 3:]
+    return res
+
+
+def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings: dict | None = None) -> dict:
+    """All loss terms of one batch: forward, the NOCS and pose losses on every sample, then the rendered
+    losses on the first len(views) samples, from the views `views` (S, Vr). Returns {term: scalar}.
+    timings (optional): gets 'forward' and 'render' seconds added."""
+    t0 = time.perf_counter()
+    out = model(b, image_features=feats)
+    t1 = time.perf_counter()
+    scale = b.scale[:, None]
+    terms = {
+        "nocs": nocs_loss(out.nocs, b.nocs, b.sym, beta=tc.weights.nocs_beta),
+        "rot": rotation_loss(out.rot6d, b.R, b.sym),
+        "trans": (out.translation / scale - b.t / scale).abs().mean(),  # canonical units (see module docstring)
+        "size": (out.size / scale - b.size / scale).abs().mean(),
+    }
+    S = len(views)
+    if S and out.means is not None:
+        rows = torch.arange(S)
+        v = torch.as_tensor(views)
+        h, w = b.sup_rgb.shape[-2:]
+        r = render_gaussians(out, rows, b.sup_viewmat[rows[:, None], v], b.sup_K[rows[:, None], v], w, h,
+                             detach_feature_geometry=not tc.weights.feature_grad_to_geometry)  # fmt: skip
+        mask = b.sup_mask[rows[:, None], v]
+        terms.update(rgb_losses(r["rgb"], b.sup_rgb[rows[:, None], v]))
+        terms["depth"] = depth_loss(r["depth"], b.sup_depth[rows[:, None], v], mask)
+        if "feat" in r:
+            terms["feature"] = feature_loss(r["feat"], targets[:S][torch.arange(S)[:, None], v], mask)
+    if timings is not None:
+        timings["forward"] = timings.get("forward", 0.0) + t1 - t0
+        timings["render"] = timings.get("render", 0.0) + time.perf_counter() - t1
+    return terms
+
+
+def make_optimizer(model: LEGAU, tc: TrainConfig) -> torch.optim.AdamW:
+    """AdamW with weight decay on weight matrices only (norm gains, biases and the learned planes are exempt)."""
+    decay, no_decay = [], []
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        (decay if p.ndim == 2 and "planes" not in name else no_decay).append(p)
+    groups = [{"params": decay, "weight_decay": tc.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    return torch.optim.AdamW(groups, lr=tc.lr, betas=(0.9, 0.99))
+
+
+def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings: dict | None = None) -> dict:
+    """One optimiser step (step is 0-based); returns the float loss terms plus 'total', 'lr', 'grad_norm'."""
+    t0 = time.perf_counter()
+    idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
+    b, feats, targets = data.batch(idx)
+    t1 = time.perf_counter()
+    terms = loss_terms(model, b, feats, targets, views, tc, timings)
+    total, _ = total_loss(terms, tc.weights)
+    t2 = time.perf_counter()
+    opt.zero_grad(set_to_none=True)
+    total.backward()
+    t3 = time.perf_counter()
+    params = [p for g in opt.param_groups for p in g["params"]]
+    gn = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip if tc.grad_clip > 0 else float("inf"))
+    lr = lr_at(step, tc)
+    for g in opt.param_groups:
+        g["lr"] = lr
+    opt.step()
+    t4 = time.perf_counter()
+    if timings is not None:
+        for k, v in (("data", t1 - t0), ("losses", t2 - t1), ("backward", t3 - t2), ("optimizer", t4 - t3)):
+            timings[k] = timings.get(k, 0.0) + v
+    res = {k: float(v.detach()) for k, v in terms.items()}
+    res.update(total=float(total.detach()), lr=lr, grad_norm=float(gn))
+    return res
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. train
+# --------------------------------------------------------------------------------------------------
+
+
+def val_score(m: dict) -> float:
+    """The number best.pt maximises: the mean of 5deg2cm, 10deg5cm and IoU75 (head pose, held-out)."""
+    return float(np.mean([m["5deg2cm"], m["10deg5cm"], m["IoU75"]]))
+
+
+def _append_jsonl(path: Path, rec: dict) -> None:
+    with open(path, "a") as f:
+        f.write(json.dumps(rec) + "\n")
+
+
+def read_log(path) -> list[dict]:
+    """The records of a run's log.jsonl (a half-written last line, from a kill, is skipped)."""
+    out = []
+    p = Path(path)
+    if p.exists():
+        for line in p.read_text().splitlines():
+            try:
+                out.append(json.loads(line))
+            except json.JSONDecodeError:
+                pass
+    return out
+
+
+def plot_training_curves(log: list[dict], path) -> None:
+    """Loss terms (log scale) and validation metrics against the step, written atomically to `path` (PNG)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    train = [r for r in log if r.get("kind") == "train"]
+    val = [r for r in log if r.get("kind") == "val"]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    if train:
+        steps = [r["step"] for r in train]
+        for k in ["total", "nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature"]:
+            if k in train[0]:
+                axes[0].plot(steps, [r[k] for r in train], label=k, lw=1)
+        axes[0].set_yscale("log")
+        axes[0].legend(fontsize=6, ncol=2)
+    axes[0].set_xlabel("step")
+    axes[0].set_title("training losses", fontsize=9)
+    if val:
+        steps = [r["step"] for r in val]
+        for k in ["5deg2cm", "10deg5cm", "IoU75", "IoU50"]:
+            axes[1].plot(steps, [r["metrics"][k] for r in val], marker="o", ms=3, label=k)
+        axes[1].set_ylim(0, 1)
+        axes[1].legend(fontsize=7)
+    axes[1].set_xlabel("step")
+    axes[1].set_title("held-out validation (head pose)", fontsize=9)
+    fig.tight_layout()
+    path = Path(path)
+    tmp = path.with_name(path.stem + ".tmp.png")
+    fig.savefig(tmp, dpi=80)
+    plt.close(fig)
+    os.replace(tmp, path)
+
+
+def validate(model: LEGAU, data: TrainData, n: int) -> dict:
+    """Head-pose metrics (pose_metrics keys) on n evenly spaced samples of the held-out split."""
+    from .evaluate import evaluate_indices
+
+    idx = np.unique(np.linspace(0, len(data) - 1, min(n, len(data))).round().astype(np.int64))
+    return evaluate_indices(model, data.ds, idx, pose_from="head", features=data.feats)["overall"]
+
+
+class _Interrupt:
+    """Turns SIGTERM into KeyboardInterrupt while training, so `kill PID` saves a checkpoint like Ctrl-C."""
+
+    def __enter__(self):
+        self.old = signal.getsignal(signal.SIGTERM)
+        try:
+            signal.signal(signal.SIGTERM, self._raise)
+        except ValueError:  # not the main thread
+            self.old = None
+        return self
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc):
+        if self.old is not None:
+            signal.signal(signal.SIGTERM, self.old)
+        return False
+
+
+def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | None = None,
+          val: TrainData | None = None, callback=None) -> dict:  # fmt: skip
+    """Train per `tc` into tc.out; returns {"step", "elapsed_s", "last", "interrupted", "val", "model"}.
+
+    resume: continue from tc.out/last.pt exactly (same weights as an uninterrupted run with the same config).
+    data, val: prebuilt TrainData of the training and held-out splits (default: built from tc.data; with
+    tc.val_samples = 0 no validation runs). callback(step, result) runs after every step; raising
+    KeyboardInterrupt in it stops the run like Ctrl-C (a checkpoint is saved).
+    """
+    from tqdm.auto import tqdm
+
+    from .encoder import load_feature_pca, load_image_encoder
+
+    torch.set_num_threads(tc.threads)
+    out = Path(tc.out)
+    out.mkdir(parents=True, exist_ok=True)
+    last, best, log_path = out / "last.pt", out / "best.pt", out / "log.jsonl"
+    encoder, pca = load_image_encoder(tc.encoder), load_feature_pca(tc.encoder)
+    cfg = tc.model_config(feature_dim=pca.out_dim)
+    if cfg.semantic_features and cfg.feature_dim != pca.out_dim:
+        raise ValueError(f"model feature_dim {cfg.feature_dim} != the encoder PCA's {pca.out_dim} components")
+    t_data = time.perf_counter()
+    if data is None:
+        data = TrainData(tc.data, "train", encoder, pca, cache=tc.cache)
+    if val is None and tc.val_samples > 0 and (Path(tc.data) / "val").is_dir():
+        val = TrainData(tc.data, "val", encoder, pca, cache=tc.cache)
+    log(f"data: {len(data)} training samples, {len(val) if val else 0} held-out ({time.perf_counter() - t_data:.1f} s)")
+
+    torch.manual_seed(tc.seed)
+    model = LEGAU(cfg, image_encoder=encoder)
+    opt = make_optimizer(model, tc)
+    start, elapsed, best_score = 0, 0.0, -1.0
+    if resume:
+        if not last.exists():
+            raise FileNotFoundError(f"--resume: no {last} to resume from; drop --resume to start a new run")
+        model, blob = load_checkpoint(last, expect_config=cfg)
+        opt = make_optimizer(model, tc)
+        if blob.get("optimizer") is None:
+            raise RuntimeError(f"{last} has no optimiser state (an exported model?): cannot resume exactly")
+        opt.load_state_dict(blob["optimizer"])
+        start, elapsed, best_score = blob["step"], blob.get("elapsed_s", 0.0), blob.get("best_score", -1.0)
+        kept = [r for r in read_log(log_path) if r.get("step", 0) <= start]
+        tmp = log_path.with_name(log_path.name + ".tmp")
+        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
+        os.replace(tmp, log_path)
+        log(f"resumed {last} at step {start}")
+    elif log_path.exists():
+        log_path.unlink()
+    log(f"model {tc.config}: {model.num_params() / 1e6:.3f} M trainable parameters; {tc.threads} thread(s)")
+    model.train()
+
+    def save(path, step):
+        save_checkpoint(path, model, step, tc, optimizer=opt, elapsed_s=elapsed, best_score=best_score)
+
+    def run_val(step):
+        nonlocal best_score
+        if val is None or tc.val_samples <= 0:
+            return None
+        model.eval()
+        m = validate(model, val, tc.val_samples)
+        model.train()
+        _append_jsonl(log_path, {"kind": "val", "step": step, "metrics": m})
+        log(f"step {step}: val 5deg2cm {m['5deg2cm']:.3f} 10deg5cm {m['10deg5cm']:.3f} IoU75 {m['IoU75']:.3f}")
+        if val_score(m) > best_score:
+            best_score = val_score(m)
+            save(best, step)
+        return m
+
+    step, interrupted, m = start, False, None
+    bar = tqdm(total=tc.steps, initial=start, disable=not tc.progress, dynamic_ncols=True, file=sys.stdout)
+    t_prev = time.perf_counter()
+    with _Interrupt():
+        try:
+            while step < tc.steps:
+                res = train_step(model, opt, data, step, tc)
+                step += 1
+                now = time.perf_counter()
+                elapsed += now - t_prev
+                t_prev = now
+                if step % tc.log_every == 0 or step == tc.steps:
+                    _append_jsonl(log_path, {"kind": "train", "step": step, "elapsed_s": round(elapsed, 2), **res})
+                    bar.set_postfix(
+                        {k: f"{v:.3g}" for k, v in res.items() if k not in ("lr", "grad_norm")}, refresh=False
+                    )
+                bar.update(1)
+                if callback is not None:
+                    callback(step, res)
+                if step % tc.ckpt_every == 0:
+                    save(last, step)
+                if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
+                    m = run_val(step)
+                    t_prev = time.perf_counter()  # validation time is not training time
+        except KeyboardInterrupt:
+            interrupted = True
+            log(f"\ninterrupted at step {step}: saving {last}")
+    bar.close()
+    save(last, step)
+    if not interrupted:
+        m = run_val(step)
+    plot_training_curves(read_log(log_path), out / "curves.png")
+    log(f"{'stopped' if interrupted else 'done'}: step {step}, {elapsed:.0f} s of training; wrote {last}, "
+        f"{out / 'curves.png'}")  # fmt: skip
+    return {"step": step, "elapsed_s": elapsed, "last": str(last), "interrupted": interrupted, "val": m, "model": model}
+
+
+def export_model(src, dst) -> None:
+    """Copy a checkpoint without its optimiser state (what ships as data_samples/legau_small.pt)."""
+    blob = read_checkpoint(src)
+    blob["optimizer"] = None
+    path = Path(dst)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    with os.fdopen(fd, "wb") as f:
+        torch.save(blob, f)
+    os.replace(tmp, path)
+
+
+def _add_train_args(ap, d: TrainConfig):
+    ap.add_argument("--config", default=d.config, choices=list(PRESETS), help="model preset (default %(default)s)")
+    ap.add_argument("--data", default=d.data, help="dataset root with train/ and val/ (default: data_samples)")
+    ap.add_argument("--encoder", default=d.encoder, help="image encoder file (default: the shipped one)")
+    ap.add_argument("--steps", type=int, default=d.steps, help="optimiser steps (default %(default)s)")
+    ap.add_argument("--batch-size", type=int, default=d.batch_size, help="samples per step (default %(default)s)")
+    ap.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (default %(default)s)")
+    ap.add_argument("--warmup", type=int, default=d.warmup, help="warm-up steps (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--threads", type=int, default=d.threads, help="torch threads (default %(default)s)")
+    ap.add_argument("--render-objects", type=int, default=d.render_objects,
+                    help="samples per batch splatted for the rendered losses (default %(default)s)")  # fmt: skip
+    ap.add_argument("--render-views", type=int, default=d.render_views, help="views per splatted sample")
+    ap.add_argument("--model", default="{}", help="JSON overrides of the preset, e.g. '{\"width\": 96}'")
+
+
+def _tc_from_args(a, **kw) -> TrainConfig:
+    try:
+        overrides = json.loads(a.model)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"--model must be a JSON object of Config fields, got {a.model!r}: {e}") from e
+    return TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
+                       lr=a.lr, warmup=a.warmup, seed=a.seed, threads=a.threads, render_objects=a.render_objects,
+                       render_views=a.render_views, model=overrides, **kw)  # fmt: skip
+
+
+def main(argv=None) -> int:
+    """`python -m legau_min train`: train LEGAU with progress, log, validation and checkpoints."""
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="python -m legau_min train", description=main.__doc__)
+    _add_train_args(ap, d)
+    ap.add_argument("--out", default=d.out, help="run folder (default %(default)s)")
+    ap.add_argument("--resume", action="store_true", help="continue exactly from OUT/last.pt")
+    ap.add_argument("--val-every", type=int, default=d.val_every, help="steps between validations")
+    ap.add_argument("--val-samples", type=int, default=d.val_samples, help="held-out samples per validation")
+    ap.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between last.pt writes")
+    ap.add_argument("--log-every", type=int, default=d.log_every, help="steps between log lines")
+    ap.add_argument("--no-cache", action="store_true", help="do not write feature caches beside the dataset")
+    ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    a = ap.parse_args(argv)
+    tc = _tc_from_args(a, out=a.out, val_every=a.val_every, val_samples=a.val_samples, ckpt_every=a.ckpt_every,
+                       log_every=a.log_every, cache=not a.no_cache, progress=not a.no_progress)  # fmt: skip
+    r = train(tc, resume=a.resume)
+    return 130 if r["interrupted"] else 0
+
+
+# --------------------------------------------------------------------------------------------------
+# 6. bench-train
+# --------------------------------------------------------------------------------------------------
+
+
+def bench_main(argv=None) -> int:
+    """`python -m legau_min bench-train`: median time of a whole training step and its phases."""
+    d = TrainConfig()
+    ap = argparse.ArgumentParser(prog="python -m legau_min bench-train", description=bench_main.__doc__)
+    _add_train_args(ap, d)
+    ap.add_argument("--repeats", type=int, default=7, help="timed steps (after 2 warm-up steps)")
+    a = ap.parse_args(argv)
+    from .encoder import load_feature_pca, load_image_encoder
+
+    tc = _tc_from_args(a, out="/dev/null", progress=False)
+    torch.set_num_threads(tc.threads)
+    encoder, pca = load_image_encoder(tc.encoder), load_feature_pca(tc.encoder)
+    data = TrainData(tc.data, "train", encoder, pca, cache=False)
+    torch.manual_seed(tc.seed)
+    model = LEGAU(tc.model_config(feature_dim=pca.out_dim), image_encoder=encoder).train()
+    opt = make_optimizer(model, tc)
+    print(f"bench-train: preset {tc.config}, batch {tc.batch_size}, {tc.render_objects} samples x "
+          f"{tc.render_views} views splatted at {data.targets.shape[-1]} px, K = {model.cfg.n_gaussians} Gaussians, "
+          f"{model.num_params() / 1e6:.3f} M parameters, torch threads {tc.threads}, "
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")  # fmt: skip
+    totals, phases = [], []
+    for i in range(a.repeats + 2):
+        t = {}
+        t0 = time.perf_counter()
+        train_step(model, opt, data, i, tc, timings=t)
+        if i >= 2:
+            totals.append(time.perf_counter() - t0)
+            phases.append(t)
+    med = float(np.median(totals))
+    print(f"whole step: median {med:.3f} s (min {min(totals):.3f}, max {max(totals):.3f}) over {a.repeats} steps")
+    for k in ("data", "forward", "render", "backward", "optimizer"):
+        v = float(np.median([p[k] for p in phases]))
+        print(f"  {k:<10} {v:.3f} s  ({100 * v / med:.0f} %)")
+    print("(data = batch decoding + cached features; forward = model; render = splats + rendered losses; "
+          "backward = all gradients, the splatter's included)")  # fmt: skip
+    return 0

@@ -1,0 +1,195 @@
+"""Training: the schedule, the cached encoder outputs, the rendered losses' indexing, checkpoints and --resume.
+
+Every check compares against an independent computation: the closed-form schedule, the encoder run directly,
+one `rasterize` call per (sample, view), and an uninterrupted run for --resume.
+"""
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+import torch
+
+from legau_min.data import SAMPLES_DIR
+from legau_min.encoder import feature_targets, load_feature_pca, load_image_encoder
+from legau_min.model import LEGAU, Config
+from legau_min.splat import rasterize
+from legau_min.train import (
+    CKPT_VERSION,
+    TrainConfig,
+    TrainData,
+    load_checkpoint,
+    loss_terms,
+    lr_at,
+    read_checkpoint,
+    render_gaussians,
+    save_checkpoint,
+    step_choices,
+    train,
+)
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def enc():
+    return load_image_encoder(), load_feature_pca()
+
+
+@pytest.fixture(scope="module")
+def data(enc):
+    return TrainData(SAMPLES_DIR, "train", *enc, cache=False)
+
+
+def tiny_tc(tmp_path, **kw):
+    d = dict(config="tiny", out=str(tmp_path), steps=4, batch_size=3, warmup=2, render_objects=2, render_views=2,
+             val_samples=0, val_every=0, log_every=1, ckpt_every=100, progress=False)  # fmt: skip
+    d.update(kw)
+    return TrainConfig(**d)
+
+
+def test_lr_schedule_closed_form():
+    tc = TrainConfig(lr=1e-3, warmup=10, steps=110, min_lr_ratio=0.1)
+    assert lr_at(0, tc) == pytest.approx(1e-4)
+    assert lr_at(9, tc) == pytest.approx(1e-3)
+    assert lr_at(10, tc) == pytest.approx(1e-3)  # the cosine starts at the peak
+    assert lr_at(60, tc) == pytest.approx(1e-4 + 0.9e-3 * 0.5)  # half-way: cos(pi / 2) = 0
+    assert lr_at(110, tc) == pytest.approx(1e-4)
+    for s in (20, 35, 80):
+        p = (s - 10) / 100
+        assert lr_at(s, tc) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p))))
+
+
+def test_step_choices_are_seeded_and_distinct():
+    tc = TrainConfig(batch_size=8, render_objects=3, render_views=2, seed=5)
+    a, va = step_choices(7, tc, 100, 8)
+    b, vb = step_choices(7, tc, 100, 8)
+    c, _ = step_choices(8, tc, 100, 8)
+    assert np.array_equal(a, b) and np.array_equal(va, vb) and not np.array_equal(a, c)
+    assert len(set(a.tolist())) == 8 and va.shape == (3, 2)
+    assert all(len(set(r.tolist())) == 2 for r in va)
+
+
+def test_cached_features_equal_the_encoder(enc, data):
+    encoder, pca = enc
+    b, feats, targets = data.batch([0, 17, 40])
+    with torch.no_grad():
+        direct = encoder(b.rgb)
+        sup = b.sup_rgb.flatten(0, 1)  # (3 * V, 3, h, w)
+        t_direct = feature_targets(encoder, pca, sup, out_hw=sup.shape[-2:]).view_as(targets)
+    # fp16 storage: relative error ~ 1e-3
+    assert torch.allclose(feats, direct, atol=2e-3 * direct.abs().max().item())
+    assert torch.allclose(targets, t_direct, atol=2e-3 * t_direct.abs().max().item())
+
+
+def test_render_gaussians_equals_one_call_per_view(enc, data):
+    torch.manual_seed(0)
+    model = LEGAU(Config.tiny(feature_dim=enc[1].out_dim), image_encoder=enc[0]).eval()
+    b, feats, _ = data.batch([3, 50, 100])
+    with torch.no_grad():
+        out = model(b, image_features=feats)
+        # give the Gaussians visible, distinct opacities so the comparison is not of empty images
+        out.opacities = torch.rand_like(out.opacities) * 0.8 + 0.1
+        rows = torch.tensor([2, 0])
+        views = torch.tensor([[1, 5], [0, 3]])
+        vm, K = b.sup_viewmat[rows[:, None], views], b.sup_K[rows[:, None], views]
+        h, w = b.sup_rgb.shape[-2:]
+        r = render_gaussians(out, rows, vm, K, w, h)
+        for i, row in enumerate(rows.tolist()):
+            for j in range(2):
+                cols = torch.cat([out.colors[row], out.features[row]], -1)
+                one = rasterize(out.means[row], out.quats[row], out.scales[row], out.opacities[row], cols,
+                                vm[i, j], K[i, j], w, h)  # fmt: skip
+                assert torch.allclose(r["rgb"][i, j], one.color[..., :3].permute(2, 0, 1), atol=1e-5)
+                assert torch.allclose(r["feat"][i, j], one.color[..., 3:].permute(2, 0, 1), atol=1e-5)
+                assert torch.allclose(r["depth"][i, j, 0], one.depth, atol=1e-5)
+
+
+def test_loss_terms_all_present_finite_and_reach_the_field(tmp_path, enc, data):
+    torch.manual_seed(0)
+    tc = tiny_tc(tmp_path)
+    model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    idx, views = step_choices(0, tc, len(data), 8)
+    b, feats, targets = data.batch(idx)
+    terms = loss_terms(model, b, feats, targets, views, tc)
+    assert set(terms) == {"nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature"}
+    assert all(torch.isfinite(v) for v in terms.values())
+    # the rendered terms alone must move the Gaussian decoder and the planes (the field)
+    (terms["rgb_l1"] + terms["depth"]).backward()
+    assert model.gaussians.out.weight.grad.abs().sum() > 0
+    assert model.nocs_head.mlp[0].weight.grad is None or model.nocs_head.mlp[0].weight.grad.abs().sum() == 0
+    # the translation term is in canonical units: |t_pred - t| / scale, checked by hand
+    with torch.no_grad():
+        out = model(b, image_features=feats)
+        hand = ((out.translation - b.t).abs() / b.scale[:, None]).mean()
+    assert float(terms["trans"].detach()) == pytest.approx(float(hand), rel=1e-5)
+
+
+def test_resume_is_exact_and_ctrl_c_saves(tmp_path, enc, data):
+    a = train(tiny_tc(tmp_path / "a"), data=data, log=lambda *_: None)
+    assert not a["interrupted"] and a["step"] == 4
+
+    def stop_at_2(step, res):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    tc_b = tiny_tc(tmp_path / "b")
+    b = train(tc_b, data=data, callback=stop_at_2, log=lambda *_: None)
+    assert b["interrupted"] and b["step"] == 2 and read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 2
+    c = train(tc_b, resume=True, data=data, log=lambda *_: None)
+    assert c["step"] == 4
+    sa, sc = a["model"].state_dict(), c["model"].state_dict()
+    assert sa.keys() == sc.keys()
+    for k in sa:
+        assert torch.equal(sa[k], sc[k]), k
+    # the resumed run's log has each step once
+    from legau_min.train import read_log
+
+    steps = [r["step"] for r in read_log(tmp_path / "b" / "log.jsonl") if r["kind"] == "train"]
+    assert steps == [1, 2, 3, 4]
+    assert (tmp_path / "b" / "curves.png").exists()
+
+
+def test_checkpoint_round_trip_and_errors(tmp_path, enc):
+    torch.manual_seed(1)
+    model = LEGAU(Config.tiny(feature_dim=16), image_encoder=enc[0])
+    p = tmp_path / "m.pt"
+    save_checkpoint(p, model, step=3)
+    loaded, blob = load_checkpoint(p)
+    assert blob["step"] == 3
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, loaded.state_dict()[k])
+
+    # truncated file
+    raw = p.read_bytes()
+    (tmp_path / "trunc.pt").write_bytes(raw[: len(raw) // 2])
+    with pytest.raises(RuntimeError, match="truncated"):
+        load_checkpoint(tmp_path / "trunc.pt")
+    # a torch file that is not a checkpoint
+    torch.save({"weights": torch.zeros(2)}, tmp_path / "other.pt")
+    with pytest.raises(RuntimeError, match="not a legau_min checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    # another file version
+    blob = torch.load(p, weights_only=True)
+    blob["version"] = CKPT_VERSION + 1
+    torch.save(blob, tmp_path / "v.pt")
+    with pytest.raises(RuntimeError, match="version"):
+        load_checkpoint(tmp_path / "v.pt")
+    # another config than the one asked for
+    with pytest.raises(ValueError, match="width"):
+        load_checkpoint(p, expect_config=replace(Config.tiny(feature_dim=16), width=64))
+    # weights that do not fit the config
+    blob = torch.load(p, weights_only=True)
+    blob["model_config"]["head_hidden"] = 48
+    torch.save(blob, tmp_path / "mismatch.pt")
+    with pytest.raises(RuntimeError, match="do not fit"):
+        load_checkpoint(tmp_path / "mismatch.pt")
+    # a config field this code does not know
+    blob = torch.load(p, weights_only=True)
+    blob["model_config"]["future_field"] = 1
+    torch.save(blob, tmp_path / "future.pt")
+    with pytest.raises(RuntimeError, match="future_field"):
+        load_checkpoint(tmp_path / "future.pt")
+    with pytest.raises(FileNotFoundError, match="train one"):
+        load_checkpoint(tmp_path / "missing.pt")
