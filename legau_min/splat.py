@@ -757,3 +757,169 @@ def load_ply(path):
     colors = torch.cat([rgb, stack(feats)], 1) if feats else rgb
     return (stack(["x", "y", "z"]), stack(["rot_0", "rot_1", "rot_2", "rot_3"]),
             torch.exp(stack(["scale_0", "scale_1", "scale_2"])), torch.sigmoid(stack(["opacity"])[:, 0]), colors)  # fmt: skip
+
+
+# --- benchmark: `python -m legau_min bench-splat` ----------------------------------------------------------
+
+
+def bench_scene(n: int, width: int, height: int, channels: int, seed: int = 0, dtype=torch.float32):
+    """The benchmark's scene, shaped like LEGAU's decoded field: (means, quats, scales, opacities, colors,
+    viewmat, K).
+
+    n Gaussians with centres uniform in the cube of diagonal 1 (the NOCS frame), per-axis scales uniform in
+    [1/3, 1] x cell with cell = side / n^(1/3) (so the object's coverage stays similar as n grows), random
+    rotations, opacities uniform in [0.05, 0.95], random colours; a camera 1.9 units away with a 30 degree
+    field of view, so the object covers about the middle 55% of the image. It is a dense scene: about 80
+    listed and 33 composited (Gaussian, pixel) pairs per pixel at n = 4096, 64 x 64.
+    """
+    from .geometry import look_at
+
+    g = torch.Generator().manual_seed(seed)
+    side = 1 / math.sqrt(3)
+    cell = side / n ** (1 / 3)
+    means = (torch.rand(n, 3, generator=g) - 0.5) * side
+    quats = torch.randn(n, 4, generator=g)
+    scales = cell * (1 / 3 + 2 / 3 * torch.rand(n, 3, generator=g))
+    opacities = 0.05 + 0.9 * torch.rand(n, generator=g)
+    colors = torch.rand(n, channels, generator=g)
+    viewmat = torch.tensor(look_at([0.8, 0.6, 1.6]), dtype=dtype)
+    f = 0.5 * width / math.tan(math.radians(15))
+    K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
+    return tuple(x.to(dtype) for x in (means, quats, scales, opacities, colors)) + (viewmat, K)
+
+
+def _time(fn, repeats: int) -> tuple[float, float]:
+    """(median, min) wall-clock seconds of fn() over `repeats` runs, after one warm-up run."""
+    import time
+
+    fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return float(np.median(times)), float(min(times))
+
+
+def _bench_case(n, res, channels, batch, repeats):
+    """Forward (no grad) and forward+backward timings of one configuration, plus its pair counts."""
+    scenes = [bench_scene(n, res, res, channels, seed=s) for s in range(batch)]
+    args = [torch.stack(x) for x in zip(*scenes)] if batch > 1 else list(scenes[0])
+    params = [x.clone().requires_grad_() for x in args[:5]]
+
+    def forward():
+        with torch.no_grad():
+            rasterize(*params, args[5], args[6], res, res)
+
+    def forward_backward():
+        out = rasterize(*params, args[5], args[6], res, res)
+        (out.color.sum() + out.depth.sum()).backward()
+
+    fwd = _time(forward, repeats)
+    fwd_bwd = _time(forward_backward, repeats)
+    return fwd, fwd_bwd, _pair_counts(args, res)
+
+
+def _pair_counts(args, res):
+    """(listed, composited) (Gaussian, pixel) pairs of a scene, batched (args[0] is (B, N, 3)) or not."""
+    with torch.no_grad():
+        b = list(args) if args[0].ndim == 3 else [x[None] for x in args]
+        proj = project_gaussians(*b[:4], b[5], b[6], res, res)
+        runs = _ellipse_runs(proj, res, res)
+        listed = int((runs.x1 - runs.x0).clamp(min=0).sum())
+        kept = len(_pixel_pairs(runs, b[0].shape[0] * res * res, transpose=False).run)
+    return listed, kept
+
+
+def _rss_kib(field: str) -> int:
+    """A memory field of /proc/self/status (VmRSS: resident now, VmHWM: the resident peak), in KiB."""
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith(field + ":"):
+                return int(line.split()[1])
+    raise RuntimeError(f"no {field} in /proc/self/status")
+
+
+def _memory_child(n, res, channels, batch):
+    """Run in a subprocess: peak resident-memory growth (bytes) of one forward+backward over the state before.
+
+    The kernel's resident peak (VmHWM) is reset first (writing 5 to /proc/self/clear_refs, Linux >= 4.0), so
+    the peak of torch's import or of building the scene does not hide the render's.
+    """
+    torch.set_num_threads(1)
+    scenes = [bench_scene(n, res, res, channels, seed=s) for s in range(batch)]
+    args = [torch.stack(x) for x in zip(*scenes)] if batch > 1 else list(scenes[0])
+    params = [x.clone().requires_grad_() for x in args[:5]]
+    small = bench_scene(64, 16, 16, channels)  # touch every code path once, so lazy set-up is not counted
+    out = rasterize(*[x.clone().requires_grad_() for x in small[:5]], small[5], small[6], 16, 16)
+    out.color.sum().backward()
+    del out
+    with open("/proc/self/clear_refs", "w") as f:
+        f.write("5")
+    before = _rss_kib("VmRSS")
+    out = rasterize(*params, args[5], args[6], res, res)
+    (out.color.sum() + out.depth.sum()).backward()
+    print((_rss_kib("VmHWM") - before) * 1024)
+
+
+def _peak_memory(n, res, channels, batch) -> float:
+    """Peak resident-memory growth (MiB) of one forward+backward, measured in a fresh subprocess."""
+    import subprocess
+    import sys
+
+    code = f"from legau_min.splat import _memory_child; _memory_child({n}, {res}, {channels}, {batch})"
+    res_ = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    return int(res_.stdout.strip().splitlines()[-1]) / 2**20
+
+
+def bench_main(argv=None) -> int:
+    """`python -m legau_min bench-splat [--quick] [--threads 1 2] [--repeats 5] [--no-memory]`."""
+    import argparse
+    import os as _os
+
+    p = argparse.ArgumentParser(prog="python -m legau_min bench-splat", description=bench_main.__doc__)
+    p.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096, 16384], help="numbers of Gaussians")
+    p.add_argument("--res", type=int, nargs="+", default=[64, 128], help="square image sides in pixels")
+    p.add_argument("--channels", type=int, nargs="+", default=[3, 19], help="C: 3 = RGB, 19 = RGB + 16 features")
+    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
+    p.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (the median is reported)")
+    p.add_argument("--batch", type=int, default=32, help="renders per call in the batched (training) table")
+    p.add_argument("--batch-sizes", type=int, nargs="+", default=[1024, 2048, 4096], help="Gaussians per render")
+    p.add_argument("--batch-res", type=int, default=32, help="image side of the batched renders")
+    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
+    p.add_argument("--no-batched", action="store_true", help="skip the batched table")
+    p.add_argument("--quick", action="store_true", help="a small smoke run (1k and 4k at 64 px, 3 repeats)")
+    a = p.parse_args(argv)
+    if a.quick:
+        a.sizes, a.res, a.repeats, a.batch, a.batch_sizes = [1024, 4096], [64], 3, 4, [1024]
+    load = _os.getloadavg()[0] if hasattr(_os, "getloadavg") else float("nan")
+    print(f"bench-splat: torch {torch.__version__}, {_os.cpu_count()} CPUs, load average {load:.2f} at start")
+    print(f"scene: legau_min.splat.bench_scene (see its docstring); medians of {a.repeats} runs (min in brackets)")
+    print("fwd = rasterize under no_grad; fwd+bwd = rasterize + backward of color.sum() + depth.sum()")
+    print("pairs: (Gaussian, pixel) pairs listed / composited; mem: peak RSS growth of one fwd+bwd (1 thread)\n")
+    header = f"{'N':>6} {'px':>4} {'C':>3} {'thr':>3} {'fwd ms':>15} {'fwd+bwd ms':>15} {'pairs':>17} {'mem MiB':>8}"
+    print(header)
+    print("-" * len(header))
+    for res in a.res:
+        for n in a.sizes:
+            for channels in a.channels:
+                mem = float("nan") if a.no_memory else _peak_memory(n, res, channels, 1)
+                for threads in a.threads:
+                    torch.set_num_threads(threads)
+                    (fm, fmin), (bm, bmin), (listed, kept) = _bench_case(n, res, channels, 1, a.repeats)
+                    print(f"{n:>6} {res:>4} {channels:>3} {threads:>3} {fm * 1e3:>7.1f} [{fmin * 1e3:>5.1f}]"
+                          f" {bm * 1e3:>7.1f} [{bmin * 1e3:>5.1f}] {listed:>8}/{kept:<8} {mem:>8.1f}", flush=True)  # fmt: skip
+    if not a.no_batched:
+        print(f"\nbatched (training): B = {a.batch} renders per call, {a.batch_res} x {a.batch_res}, C = 19")
+        print(header)
+        print("-" * len(header))
+        for n in a.batch_sizes:
+            mem = float("nan") if a.no_memory else _peak_memory(n, a.batch_res, 19, a.batch)
+            for threads in a.threads:
+                torch.set_num_threads(threads)
+                (fm, fmin), (bm, bmin), (listed, kept) = _bench_case(n, a.batch_res, 19, a.batch, a.repeats)
+                print(f"{n:>6} {a.batch_res:>4} {19:>3} {threads:>3} {fm * 1e3:>7.1f} [{fmin * 1e3:>5.1f}]"
+                      f" {bm * 1e3:>7.1f} [{bmin * 1e3:>5.1f}] {listed:>8}/{kept:<8} {mem:>8.1f}", flush=True)  # fmt: skip
+    load = _os.getloadavg()[0] if hasattr(_os, "getloadavg") else float("nan")
+    print(f"\nload average {load:.2f} at the end (the machine is shared: compare min and median)")
+    return 0
