@@ -56,6 +56,8 @@ from .geometry import rotation_6d_to_matrix
 
 @dataclass
 class Config:
+    """Every size and switch of the model. Presets: `Config.tiny()`, `Config.small()` (= the defaults), `Config.paper()`."""
+
     # --- inputs ---
     n_points: int = 1024  # N, points per sample; the batch must carry exactly this many
     n_categories: int = 6  # categories in the registry; category ids index `mean_sizes`
@@ -124,7 +126,7 @@ class Config:
         step is the paper's cross-attention to one token. Constructible and countable; not meant for a CPU.
         """
         d = dict(width=256, n_heads=8, n_blocks=12, mlp_ratio=4.0, pointnet_hidden=(128, 128), plane_res=32)
-        d.update(plane_channels=32, gaussian_grid=(64, 32, 64), feature_dim=32, text_mode="cross1")
+        d.update(plane_channels=32, gaussian_grid=(64, 32, 64), text_mode="cross1")
         d.update(decoder_hidden=128, head_hidden=256, pose_hidden=128)
         return cls(**{**d, **kw})
 
@@ -237,7 +239,9 @@ def nearest_centres(points: torch.Tensor, centres: torch.Tensor, n: int):
     (PointNet++ feature propagation). idx[..., 0] is the point's Voronoi cell. Distances are computed per
     element (no matrix-product shortcut, whose rounding could depend on the position in the matrix).
     """
-    d2 = sum((points[:, :, None, i] - centres[:, None, :, i]).square() for i in range(3))  # (B, N, M)
+    d2 = torch.zeros(points.shape[0], points.shape[1], centres.shape[1], dtype=points.dtype, device=points.device)
+    for i in range(3):  # coordinate by coordinate, in place: several times faster than one (B, N, M, 3) tensor
+        d2 += (points[..., i].contiguous()[:, :, None] - centres[..., i].contiguous()[:, None]).square_()
     idx, dist = [], []
     for _ in range(n):  # n rounds of min are cheaper than topk for n = 3
         d, i = d2.min(2, keepdim=True)
