@@ -1,10 +1,16 @@
 """`python -m legau_min demo`: the README's main job.
 
-Until a trained checkpoint ships (the training issue), the demo shows the data pipeline end to end on a shipped
-held-out sample: the observed crop, its depth and visible mask, the ground-truth NOCS map, the back-projected
-points coloured by NOCS, the pose (axes and 3D box) drawn on the image, and the canonical supervision views. It
-also re-derives the pose from the NOCS correspondences with Umeyama, the NOCS baseline's geometry, and prints its
-error against the ground truth.
+With the shipped checkpoint (data_samples/legau_small.pt) the demo loads it and a shipped held-out sample (an
+instance the network never saw), predicts, prints the pose, the size and their errors against the ground
+truth (for the regressed pose and for the NOCS + Umeyama baseline), and writes a figure to --out: the input
+crop, the predicted and true NOCS at the points, both boxes and axes on the image, and the predicted Gaussians
+rendered from two canonical views beside the true renders.
+
+Without a checkpoint (a fresh clone before `train`, or --checkpoint pointing nowhere) it says so and falls
+back to the data pipeline: the observed crop, its depth and visible mask, the ground-truth NOCS map, the
+back-projected points coloured by NOCS, the pose (axes and 3D box) drawn on the image, and the canonical
+supervision views; it also re-derives the pose from the true NOCS correspondences with Umeyama, the NOCS
+baseline's geometry, and prints its error against the ground truth.
 """
 
 from __future__ import annotations
@@ -17,12 +23,86 @@ import numpy as np
 
 
 def main(argv=None) -> int:
+    from .train import SHIPPED_CHECKPOINT
+
     ap = argparse.ArgumentParser(prog="python -m legau_min demo", description=__doc__.split("\n\n")[0])
+    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
     ap.add_argument("--data", default=None, help="dataset folder (default: the shipped data_samples/legau_samples)")
     ap.add_argument("--split", default="val", help="split to draw from (default: val, the held-out instances)")
-    ap.add_argument("--index", type=int, default=None, help="sample index (default: the first mug)")
+    ap.add_argument(
+        "--index", type=int, default=None, help="sample index (default: the first mug with its handle in view)"
+    )
     ap.add_argument("--out", default="legau_demo", help="output folder for the figure (default: ./legau_demo)")
     a = ap.parse_args(argv)
+    if not Path(a.checkpoint).exists():
+        print(f"no checkpoint at {a.checkpoint}: showing the data pipeline only "
+              "(train one with `python -m legau_min train`, see the README)")  # fmt: skip
+        return pipeline_demo(a)
+    return model_demo(a)
+
+
+def _first_mug(ds) -> int:
+    from .categories import CATEGORY_NAMES
+
+    cats = ds.instances["category_id"][ds.arrays["instance"][:]]
+    mugs = np.flatnonzero(cats == CATEGORY_NAMES.index("mug"))
+    seen = mugs[ds.arrays["handle_visible"][:][mugs]]  # prefer a mug whose handle shows: its pose is defined
+    return int(seen[0]) if len(seen) else int(mugs[0]) if len(mugs) else 0
+
+
+def model_demo(a) -> int:
+    """Predict on one shipped held-out sample with the checkpoint, print the errors, write the figure."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import torch
+
+    from .categories import CATEGORY_NAMES, sample_symmetry
+    from .data import DEPTH_UNIT, NOCS_UNIT, SAMPLES_DIR, LegauDataset
+    from .metrics import iou_3d, rotation_error_deg, translation_error_cm
+    from .predict import predict, prediction_figure, save_figure
+    from .train import load_checkpoint
+
+    torch.set_num_threads(1)
+    model, blob = load_checkpoint(a.checkpoint)
+    ds = LegauDataset(a.data or SAMPLES_DIR, a.split)
+    index = _first_mug(ds) if a.index is None else a.index
+    rec = ds.record(index)
+    inst = int(rec["instance"])
+    name = CATEGORY_NAMES[int(ds.instances["category_id"][inst])]
+    sym = sample_symmetry(name, bool(rec["handle_visible"]))
+    R, t, size = (rec[k].astype(np.float64) for k in ("R", "t", "size"))
+    print(f"checkpoint {a.checkpoint} (step {blob['step']}); sample {index} of {ds.root}: a held-out {name} "
+          f"(scored as {sym}; handle visible: {bool(rec['handle_visible'])})")  # fmt: skip
+    np.set_printoptions(precision=3, suppress=True)
+    print(f"  true       t (m) {t}  size (m) {size}")
+    preds = {}
+    for pose_from in ("head", "nocs"):
+        p = predict(model, rec["rgb"], rec["depth"] * DEPTH_UNIT, rec["mask"], rec["K"], name, pose_from=pose_from)
+        preds[pose_from] = p
+        deg = float(rotation_error_deg(p.R[None], R[None], [sym])[0])
+        cm = float(translation_error_cm(p.t[None], t[None])[0])
+        iou = float(
+            np.atleast_1d(iou_3d(p.R[None], p.t[None], p.size[None], R[None], t[None], size[None], sym=[sym]))[0]
+        )
+        print(f"  pose from {pose_from:<4} t (m) {p.t}  size (m) {p.size}   rotation error {deg:.1f} deg, "
+              f"translation error {cm:.2f} cm, 3D IoU {iou:.3f}")  # fmt: skip
+    p = preds["head"]
+    cols, rows = np.floor(p.uv).astype(int).T
+    true_nocs = rec["nocs"][rows, cols].astype(np.float64) * NOCS_UNIT
+    sup = ds.instances
+    views = (torch.as_tensor(sup["sup_viewmat"][inst][:2]), torch.as_tensor(sup["sup_K"][inst][:2]),
+             sup["sup_rgb"][inst][:2], sup["sup_rgb"].shape[2])  # fmt: skip
+    fig = prediction_figure(p, rec["rgb"], rec["K"], truth={"R": R, "t": t, "size": size, "nocs": true_nocs},
+                            views=views, title=f"legau_min: a held-out {name}, regressed pose")  # fmt: skip
+    out = Path(a.out)
+    save_figure(fig, out / "demo.png")
+    print(f"wrote {out / 'demo.png'}")
+    return 0
+
+
+def pipeline_demo(a) -> int:
+    """The fallback without a checkpoint: the data pipeline on one held-out sample (see the module docstring)."""
 
     import matplotlib
 
@@ -38,9 +118,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     ds = LegauDataset(a.data or SAMPLES_DIR, a.split)
     if a.index is None:
-        cats = ds.instances["category_id"][ds.arrays["instance"][:]]
-        mugs = np.flatnonzero(cats == CATEGORY_NAMES.index("mug"))
-        a.index = int(mugs[0]) if len(mugs) else 0
+        a.index = _first_mug(ds)
     b = ds.batch([a.index])
     name = CATEGORY_NAMES[int(b.category_id[0])]
     R, t, size = b.R[0].numpy(), b.t[0].numpy(), b.size[0].numpy()
@@ -48,7 +126,9 @@ def main(argv=None) -> int:
     print(f"  true translation (m): {np.array2string(t, precision=3)}   size (m): {np.array2string(size, precision=3)}")
 
     # The NOCS baseline's geometry on the true correspondences: points ~ s R (nocs - 0.5) + t.
-    s_fit, R_fit, t_fit = (np.asarray(v) for v in umeyama(b.nocs[0].double().numpy() - 0.5, b.points[0].double().numpy()))
+    s_fit, R_fit, t_fit = (
+        np.asarray(v) for v in umeyama(b.nocs[0].double().numpy() - 0.5, b.points[0].double().numpy())
+    )
     print(
         f"  Umeyama from the true NOCS and the noisy points: rotation error {rotation_angle_deg(R_fit, R):.2f} deg, "
         f"translation error {np.linalg.norm(t_fit - t) * 100:.2f} cm, scale {float(s_fit):.4f} m "

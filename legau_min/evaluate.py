@@ -49,7 +49,8 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
     """Predictions for a Batch as numpy: R (B, 3, 3), t (B, 3), size (B, 3), nocs (B, N, 3), and the Gaussians'
     surface points (a list of (k_i, 3) canonical centres with opacity >= 0.5) when the model has a field.
 
-    pose_from: "head" (regressed) or "nocs" (pose_from_nocs on the predicted NOCS, seeded per sample).
+    pose_from: "head" (regressed) or "nocs" (pose_from_nocs on the predicted NOCS clipped to [0, 1], seeded
+    per sample).
     """
     from .geometry import pose_from_nocs
 
@@ -62,7 +63,7 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
         R, t, s = [], [], []
         for i in range(len(b)):
             Ri, ti, si, _, _ = pose_from_nocs(
-                out.nocs[i].double().numpy(), b.points[i].double().numpy(), seed=[seed, i]
+                out.nocs[i].double().clamp(0, 1).numpy(), b.points[i].double().numpy(), seed=[seed, i]
             )
             R.append(Ri), t.append(ti), s.append(si)
         res.update(R=np.stack(R), t=np.stack(t), size=np.stack(s))

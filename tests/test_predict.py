@@ -1,0 +1,119 @@
+"""predict(): the points it builds round-trip through the pinhole model, its output is a valid pose, and every
+bad input named in the issue gets a clear error (NaN/zero depth dropped with a warning, too few points, an
+empty mask, an unknown category, wrong shapes, a truncated or foreign checkpoint)."""
+
+import warnings
+
+import numpy as np
+import pytest
+import torch
+
+from legau_min.data import DEPTH_UNIT, SAMPLES_DIR, LegauDataset
+from legau_min.encoder import load_image_encoder
+from legau_min.geometry import project
+from legau_min.model import LEGAU, Config
+from legau_min.predict import MIN_POINTS, predict, prediction_figure, sample_points
+from legau_min.train import save_checkpoint
+
+torch.set_num_threads(1)
+
+
+@pytest.fixture(scope="module")
+def model():
+    torch.manual_seed(0)
+    return LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()).eval()
+
+
+@pytest.fixture(scope="module")
+def sample():
+    ds = LegauDataset(SAMPLES_DIR, "val")
+    rec = ds.record(5)
+    return {"rgb": rec["rgb"], "depth": rec["depth"] * DEPTH_UNIT, "mask": rec["mask"], "K": rec["K"],
+            "category": "bottle" if int(ds.instances["category_id"][rec["instance"]]) == 0 else None, "rec": rec}  # fmt: skip
+
+
+def args(s, **kw):
+    d = {k: s[k] for k in ("rgb", "depth", "mask", "K")}
+    d.update(kw)
+    return d
+
+
+def test_points_round_trip_through_the_camera(sample):
+    pts, uv, n_valid, n_dropped = sample_points(sample["depth"], sample["mask"], sample["K"].astype(np.float64), 500)
+    uv2, z = project(pts, sample["K"].astype(np.float64))
+    assert np.allclose(uv2, uv, atol=1e-9)
+    rows, cols = np.floor(uv[:, 1]).astype(int), np.floor(uv[:, 0]).astype(int)
+    assert np.allclose(z, sample["depth"][rows, cols]) and sample["mask"][rows, cols].all()
+    assert n_valid == sample["mask"].sum() and n_dropped == 0
+    assert np.allclose(uv % 1, 0.5)  # pixel centres
+
+
+def test_predict_returns_a_pose(model, sample):
+    assert sample["category"] == "bottle"
+    p = predict(model, **args(sample), category="bottle")
+    assert np.allclose(p.R.T @ p.R, np.eye(3), atol=1e-5) and np.linalg.det(p.R) == pytest.approx(1, abs=1e-5)
+    assert p.t.shape == (3,) and p.size.shape == (3,) and p.nocs.shape == (model.cfg.n_points, 3)
+    assert p.gaussians["means"].shape == (model.cfg.n_gaussians, 3)
+    # the translation head is a residual from the points' centroid: within the object's reach of it
+    assert np.linalg.norm(p.t - p.points.mean(0)) < 0.5
+    q = predict(model, **args(sample), category="bottle", pose_from="nocs")
+    assert q.pose_from == "nocs" and np.allclose(q.R.T @ q.R, np.eye(3), atol=1e-6)
+    fig = prediction_figure(p, sample["rgb"], sample["K"])
+    assert len(fig.axes) >= 5
+
+
+def test_invalid_depth_is_dropped_with_a_warning(model, sample):
+    depth = sample["depth"].copy()
+    where = np.flatnonzero(sample["mask"])
+    depth.flat[where[:5]] = np.nan
+    depth.flat[where[5:12]] = 0.0
+    with pytest.warns(UserWarning, match="dropped 12 of"):
+        p = predict(model, **args(sample, depth=depth), category="bottle")
+    assert p.n_dropped == 12 and np.isfinite(p.points).all() and (p.points[:, 2] > 0).all()
+
+
+def test_too_few_points_and_empty_mask(model, sample):
+    mask = np.zeros_like(sample["mask"])
+    with pytest.raises(ValueError, match="mask is empty"):
+        predict(model, **args(sample, mask=mask), category="bottle")
+    mask.flat[np.flatnonzero(sample["mask"])[: MIN_POINTS - 1]] = True
+    with pytest.raises(ValueError, match=f"only {MIN_POINTS - 1} mask pixels"):
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            predict(model, **args(sample, mask=mask), category="bottle")
+
+
+def test_bad_shapes_and_category(model, sample):
+    with pytest.raises(ValueError, match="unknown category 'spoon'"):
+        predict(model, **args(sample), category="spoon")
+    with pytest.raises(ValueError, match=r"rgb must be an \(H, W, 3\)"):
+        predict(model, **args(sample, rgb=sample["rgb"].transpose(2, 0, 1)), category="bottle")
+    with pytest.raises(ValueError, match="depth must be"):
+        predict(model, **args(sample, depth=sample["depth"][:-4]), category="bottle")
+    with pytest.raises(ValueError, match="mask must be"):
+        predict(model, **args(sample, mask=sample["mask"][:, :-1]), category="bottle")
+    with pytest.raises(ValueError, match="K must be the 3 x 3"):
+        predict(model, **args(sample, K=np.eye(4)), category="bottle")
+    with pytest.raises(ValueError, match="multiples of 4"):
+        s = {k: sample[k][:62, :62] for k in ("rgb", "depth", "mask")}
+        predict(model, **args(sample, **s), category="bottle")
+    with pytest.raises(ValueError, match=r"in \[0, 1\]"):
+        predict(model, **args(sample, rgb=sample["rgb"].astype(np.float32)), category="bottle")
+    with pytest.raises(ValueError, match="pose_from"):
+        predict(model, **args(sample), category="bottle", pose_from="icp")
+
+
+def test_bad_checkpoints(tmp_path, model, sample):
+    p = tmp_path / "m.pt"
+    save_checkpoint(p, model, step=0)
+    raw = p.read_bytes()
+    (tmp_path / "cut.pt").write_bytes(raw[:1000])
+    with pytest.raises(RuntimeError, match="truncated"):
+        predict(tmp_path / "cut.pt", **args(sample), category="bottle")
+    torch.save({"state_dict": {}}, tmp_path / "other.pt")
+    with pytest.raises(RuntimeError, match="not a legau_min checkpoint"):
+        predict(tmp_path / "other.pt", **args(sample), category="bottle")
+    # a checkpoint loaded from disk predicts exactly what the module does
+    a = predict(p, **args(sample), category="bottle")
+    b = predict(model, **args(sample), category="bottle")
+    assert np.allclose(a.R, b.R, atol=1e-6) and np.allclose(a.t, b.t, atol=1e-7)
