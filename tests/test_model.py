@@ -420,3 +420,19 @@ def test_bad_config_is_rejected():
         Config(plane_res=40)
     with pytest.raises(ValueError, match="mean_sizes"):
         LEGAU(Config.tiny(mean_sizes=[[0.1, 0.1, 0.1]], image_encoder="random"))
+
+
+def test_gaussians_render_and_train_through_the_splatter(tiny):
+    """The canonical Gaussians feed splat.rasterize as they are; an image loss reaches the decoder and the planes."""
+    from legau_min.geometry import look_at
+    from legau_min.splat import rasterize
+
+    m = build(make_cfg()).train()
+    out = m(make_batch(1))
+    view = torch.tensor(look_at([0.0, 0.6, 2.0]), dtype=torch.float32)  # 2 units away: the cube fills the view
+    K = torch.tensor([[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]])
+    colors = torch.cat([out.colors[0], out.features[0]], -1)  # RGB and features in one pass
+    r = rasterize(out.means[0], out.quats[0], out.scales[0], out.opacities[0], colors, view, K, 32, 32)
+    assert r.color.shape[-1] == 3 + m.cfg.feature_dim and r.alpha.max() > 0.05  # the initial cloud is visible
+    r.color.square().mean().backward()
+    assert m.gaussians.out.weight.grad.abs().sum() > 0 and m.field.planes.grad.abs().sum() > 0
