@@ -30,22 +30,28 @@ into alpha, i.e. into means, scales, quaternions and opacities. LEGAU supervises
 the field, so we keep gsplat's choice; a caller that wants Feature 3DGS's behaviour renders the features in
 a second call with detached geometry.
 
-Two implementations of step 4-5, tested against each other:
+Two implementations of steps 4-5, tested against each other (and both against an independent brute-force
+renderer in tests/test_splat.py):
 
 - `rasterize_tiles`, the readable reference: gsplat's algorithm literally. Gaussians are listed per
-  16 x 16 tile their box touches, sorted by (tile, depth), and every tile is evaluated densely as a
+  `tile_size` tile their box touches, sorted by (tile, depth), and every tile is evaluated densely as a
   (Gaussians in the tile, pixels in the tile) array with a cumulative product for the transmittance.
-  Its memory grows as tiles x (Gaussians per tile) x tile pixels.
-- `rasterize`, the fast path used everywhere else: it lists (Gaussian, pixel) pairs directly, one pair
-  per pixel centre inside each Gaussian's 3.33-sigma box (a tile of one pixel), and composites the pairs
-  with a segmented cumulative sum of log(1 - alpha) and `index_add`. The image is the same for every tile
-  size: outside its box a Gaussian's alpha is below o exp(-3.33^2 / 2) < 1/255, so it is skipped either
-  way (`tile_size` only sets the tiles that the pair list is built from, see `_pixel_pairs`). Its memory
-  grows with the number of pairs, i.e. with the total area (in pixels) of the Gaussians' boxes, summed
-  over renders: about N x (mean footprint in pixels), never N x pixels.
+  Its memory grows as (tile, Gaussian) pairs x tile pixels.
+- `rasterize`, the fast path used everywhere else. Most of a splatter's time goes into finding the pairs,
+  so it lists only the pixel centres where alpha >= 1/255 can hold: each Gaussian's ellipse
+  sigma <= log(255 o), row by row, each row a run of consecutive pixels whose ends are solved in closed
+  form (`_ellipse_runs`; about half the pixels of the 3.33-sigma box). One stable sort by pixel of pairs
+  listed in depth order gives every pixel's list front to back; the transmittance is a segmented
+  cumulative sum of log(1 - alpha) in float64; the stop is applied; the kept pairs' weights (`_Weights`)
+  and the compositing of all C + 2 channels (colour, depth, and a channel of ones whose sum is alpha) as
+  one sparse (pixels x Gaussians) CSR product (`_Composite`) have hand-written backward passes.
+  The image does not depend on `tile_size` (a pair outside a Gaussian's ellipse has alpha < 1/255 and is
+  skipped in either scheme), so the fast path accepts it for the common signature and ignores it.
+  Memory grows with the number of listed pairs (120-160 bytes per pair at its peak, bench-splat), i.e. with the
+  Gaussians' total footprint in pixels summed over renders, never with N x pixels.
 
 The discrete choices (which pairs, their order, the alpha skip and the transmittance stop) are made under
-`torch.no_grad()`; the kept pairs' alphas and weights are then recomputed with autograd, so gradients
+`torch.no_grad()`; the kept pairs' alphas and weights are then recomputed differentiably, so gradients
 reach means, quaternions (through the normalisation), scales, opacities, colours and the background.
 
 Defined behaviour for degenerate input (no NaN in outputs or gradients):
@@ -101,13 +107,20 @@ def _as_tensor(x, like: torch.Tensor, name: str) -> torch.Tensor:
     return x.to(device=like.device, dtype=like.dtype)
 
 
-def _check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, background, tile_size):
-    """Raise a ValueError naming the problem (and the fix) for any malformed input; return (B or None, C)."""
+def _check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, background, near_plane,
+                  eps2d, tile_size):  # fmt: skip
+    """Raise a ValueError naming the problem (and the fix) for any malformed input.
+
+    Returns (B or None, C, viewmat, K, background) with the cameras and background as tensors of means' dtype;
+    in a batch, viewmat (4, 4) and K (3, 3) are shared by every render.
+    """
     if not isinstance(means, torch.Tensor) or means.ndim not in (2, 3) or means.shape[-1] != 3:
         raise ValueError(
             f"means must be a (N, 3) tensor, or (B, N, 3) for a batch, got "
             f"{tuple(means.shape) if isinstance(means, torch.Tensor) else type(means).__name__}"
         )
+    if not means.is_floating_point():
+        raise ValueError(f"means must be a floating-point tensor, got dtype {means.dtype}")
     lead = tuple(means.shape[:-1])  # (N,) or (B, N)
     batched = means.ndim == 3
     expect = {"quats": (quats, 4), "scales": (scales, 3), "colors": (colors, None)}
@@ -122,23 +135,32 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, he
     if not isinstance(opacities, torch.Tensor) or tuple(opacities.shape) != lead:
         got = tuple(opacities.shape) if isinstance(opacities, torch.Tensor) else type(opacities).__name__
         raise ValueError(f"opacities must have shape {lead} (one value per Gaussian, in [0, 1]), got {got}")
-    vshape = (lead[0], 4, 4) if batched else (4, 4)
-    if tuple(viewmat.shape) != vshape:
-        raise ValueError(f"viewmat must have shape {vshape} (world-to-camera), got {tuple(viewmat.shape)}")
-    kshape = (lead[0], 3, 3) if batched else (3, 3)
-    if tuple(K.shape) != kshape:
-        raise ValueError(f"K must have shape {kshape} (pixels), got {tuple(K.shape)}")
+    for name, x in (("quats", quats), ("scales", scales), ("opacities", opacities), ("colors", colors)):
+        if x.dtype != means.dtype:
+            raise ValueError(f"{name} has dtype {x.dtype} but means has {means.dtype}; use one dtype for all")
+    viewmat, K = _as_tensor(viewmat, means, "viewmat"), _as_tensor(K, means, "K")
+    vshape = ((lead[0], 4, 4), (4, 4)) if batched else ((4, 4),)
+    if tuple(viewmat.shape) not in vshape:
+        raise ValueError(f"viewmat must have shape {' or '.join(map(str, vshape))} (world-to-camera), got "
+                         f"{tuple(viewmat.shape)}")  # fmt: skip
+    kshape = ((lead[0], 3, 3), (3, 3)) if batched else ((3, 3),)
+    if tuple(K.shape) not in kshape:
+        raise ValueError(f"K must have shape {' or '.join(map(str, kshape))} (pixels), got {tuple(K.shape)}")
     check_intrinsics(K)
     for name, v in (("width", width), ("height", height), ("tile_size", tile_size)):
         if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < 1:
             raise ValueError(f"{name} must be an integer >= 1, got {v!r}")
+    if not (isinstance(eps2d, (int, float)) and math.isfinite(eps2d) and eps2d >= 0):
+        raise ValueError(f"eps2d must be a finite number >= 0 (px^2; gsplat uses 0.3), got {eps2d!r}")
+    if not (isinstance(near_plane, (int, float)) and math.isfinite(near_plane)):
+        raise ValueError(f"near_plane must be a finite number (camera z, metres), got {near_plane!r}")
     C = colors.shape[-1]
     if background is not None:
-        ok = (C,) if not batched else None
+        background = _as_tensor(background, means, "background")
         bshape = tuple(background.shape)
         if not (bshape == (C,) or (batched and bshape == (lead[0], C))):
             raise ValueError(
-                f"background must have shape ({C},) (one value per channel{'' if ok else ', or (B, C)'}), "
+                f"background must have shape ({C},) (one value per channel{', or (B, C)' if batched else ''}), "
                 f"got {bshape}; pass zeros for feature channels"
             )
     named = dict(means=means, quats=quats, scales=scales, opacities=opacities, colors=colors)
@@ -152,7 +174,7 @@ def _check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, he
         raise ValueError("scales must be >= 0 (linear standard deviations): pass exp(log_scales)")
     if ((opacities < 0) | (opacities > 1)).any():
         raise ValueError("opacities must lie in [0, 1]: pass sigmoid(logits)")
-    return (lead[0] if batched else None), C
+    return (lead[0] if batched else None), C, viewmat, K, background
 
 
 # --- step 1-3: covariance, projection, culling ------------------------------------------------------------
@@ -248,7 +270,7 @@ def project_gaussians(
     return Projection(means2d, conics, z, opacities, torch.stack([a, b, c], -1), radii)
 
 
-# --- the pair alpha, shared by both paths -----------------------------------------------------------------
+# --- the readable reference: gsplat's tiles, literally ----------------------------------------------------
 
 
 def _alpha(means2d, conics, opacities, px, py):
@@ -261,9 +283,6 @@ def _alpha(means2d, conics, opacities, px, py):
     sigma = 0.5 * (conics[..., 0] * dx * dx + conics[..., 2] * dy * dy) + conics[..., 1] * dx * dy
     alpha = (opacities * torch.exp(-sigma)).clamp(max=ALPHA_MAX)
     return alpha, sigma
-
-
-# --- the readable reference: gsplat's tiles, literally ----------------------------------------------------
 
 
 def _tile_ranges(means2d, radii, width, height, tile_size):
@@ -340,7 +359,9 @@ def rasterize_tiles(
 
     Same arguments and result as `rasterize`; slow (it exists to be read and to test the fast path).
     """
-    B, C = _check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, background, tile_size)
+    B, C, viewmat, K, background = _check_inputs(
+        means, quats, scales, opacities, colors, viewmat, K, width, height, background, near_plane, eps2d, tile_size
+    )
     b_means, b_quats, b_scales, b_opac, b_colors, b_view, b_K, b_bg = _batch(
         means, quats, scales, opacities, colors, viewmat, K, background, B
     )
@@ -603,18 +624,16 @@ class _Composite(torch.autograd.Function):
 
 
 def _batch(means, quats, scales, opacities, colors, viewmat, K, background, B):
-    """Give every input a leading batch axis (B = None: unbatched -> batch of one); cast cameras to means' dtype."""
-    viewmat = _as_tensor(viewmat, means, "viewmat")
-    K = _as_tensor(K, means, "K")
+    """Give every input a leading batch axis (B = None: unbatched -> a batch of one)."""
     C = colors.shape[-1]
-    if background is None:
-        background = torch.zeros(C, dtype=means.dtype, device=means.device)
-    background = _as_tensor(background, means, "background")
     if B is None:
         means, quats, scales, opacities, colors = (x[None] for x in (means, quats, scales, opacities, colors))
-        viewmat, K = viewmat[None], K[None]
-    if background.ndim == 1:
-        background = background.expand(means.shape[0], C)
+    Bn = means.shape[0]
+    viewmat = viewmat.expand(Bn, 4, 4)
+    K = K.expand(Bn, 3, 3)
+    if background is None:
+        background = torch.zeros(C, dtype=means.dtype, device=means.device)
+    background = background.expand(Bn, C)
     return means, quats, scales, opacities, colors, viewmat, K, background
 
 
@@ -641,15 +660,19 @@ def rasterize(
 
     means (N, 3) world; quats (N, 4) w-first, any norm; scales (N, 3) linear, >= 0; opacities (N,) in [0, 1];
     colors (N, C), any C >= 1 (RGB, features, or both); viewmat (4, 4) world-to-camera, OpenCV axes; K (3, 3)
-    pixels; width, height in pixels. Batched: a leading B on every Gaussian input and on viewmat (B, 4, 4)
-    and K (B, 3, 3) (use `.expand` to render one set of Gaussians from several views without copies).
+    pixels; width, height in pixels. Batched: a leading B on every Gaussian input, viewmat (B, 4, 4) or one
+    (4, 4) for all, K (B, 3, 3) or one (3, 3) (`.expand` renders one set of Gaussians from several views
+    without copies).
     background: (C,) (or (B, C)) added as T_final * background to every channel; None means zeros.
     near_plane: Gaussians whose centre has camera z <= near_plane are dropped. eps2d: px^2 added to the 2D
     covariance diagonal. antialiased: multiply opacity by sqrt(det / det_blurred) (gsplat's "antialiased"
-    mode). tile_size: side of the tiles the pair list is built from (the image does not depend on it).
+    mode). tile_size: gsplat's tile side, used by `rasterize_tiles`; this fast path lists pairs per ellipse
+    row instead and gives the same image for every tile size (see the module docstring).
     Returns `RasterOutput` (color (H, W, C), alpha, depth, depth_accum (H, W), radii, means2d (N, 2)).
     """
-    B, C = _check_inputs(means, quats, scales, opacities, colors, viewmat, K, width, height, background, tile_size)
+    B, C, viewmat, K, background = _check_inputs(
+        means, quats, scales, opacities, colors, viewmat, K, width, height, background, near_plane, eps2d, tile_size
+    )
     means, quats, scales, opacities, colors, viewmat, K, background = _batch(
         means, quats, scales, opacities, colors, viewmat, K, background, B
     )

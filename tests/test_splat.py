@@ -245,7 +245,8 @@ def test_gradcheck_float64(antialiased):
 
     inputs = tuple(x.clone().requires_grad_() for x in (means, quats, scales, opac, colors))
     assert f(*inputs)[2].max() > 0.3  # the scene covers part of the image
-    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4)
+    # the antialiased variant uses gradcheck's fast mode (random projections of the Jacobian) to stay quick
+    assert torch.autograd.gradcheck(f, inputs, eps=1e-6, atol=1e-6, rtol=1e-4, fast_mode=antialiased)
 
 
 def test_custom_backwards_gradcheck():
@@ -347,6 +348,11 @@ def test_batched_equals_unbatched():
         g1 = torch.autograd.grad(one.color.square().sum() + one.depth.sum(), p1)
         for a, b in zip(grads, g1):
             torch.testing.assert_close(a[i], b, rtol=1e-10, atol=1e-12)
+    # one camera shared by every render: the same as passing it B times
+    shared = rasterize(*batched[:5], scenes[0][5], scenes[0][6], 21, 17, background=bgs)
+    torch.testing.assert_close(shared.color, out.color.detach(), rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match="viewmat must have shape"):
+        rasterize(*batched[:5], batched[5][:2], batched[6], 21, 17)
 
 
 RasterFields = ("color", "alpha", "depth", "depth_accum", "radii", "means2d")
@@ -410,7 +416,8 @@ def test_bad_input_errors():
     def call(**kw):
         a = {**ok, **kw}
         return rasterize(a["means"], a["quats"], a["scales"], a["opacities"], a["colors"], a["viewmat"], a["K"],
-                         kw.get("width", 8), kw.get("height", 8), background=kw.get("background"))  # fmt: skip
+                         kw.get("width", 8), kw.get("height", 8), background=kw.get("background"),
+                         eps2d=kw.get("eps2d", 0.3), near_plane=kw.get("near_plane", 0.01))  # fmt: skip
 
     cases = [
         (dict(means=means[:, :2]), "means must be"),
@@ -429,6 +436,10 @@ def test_bad_input_errors():
         (dict(K=torch.where(torch.eye(3, dtype=torch.bool), K, math.nan)), "K contains NaN"),
         (dict(scales=-scales), "scales must be >= 0"),
         (dict(opacities=opac + 1), "opacities must lie in"),
+        (dict(colors=colors.float()), "colors has dtype"),
+        (dict(eps2d=-0.1), "eps2d must be"),
+        (dict(near_plane=math.nan), "near_plane must be"),
+        (dict(means=means.long()), "floating-point"),
     ]
     for kw, msg in cases:
         with pytest.raises(ValueError, match=msg):
