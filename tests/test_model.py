@@ -436,3 +436,16 @@ def test_gaussians_render_and_train_through_the_splatter(tiny):
     assert r.color.shape[-1] == 3 + m.cfg.feature_dim and r.alpha.max() > 0.05  # the initial cloud is visible
     r.color.square().mean().backward()
     assert m.gaussians.out.weight.grad.abs().sum() > 0 and m.field.planes.grad.abs().sum() > 0
+
+
+def test_text_free_model_needs_no_text_and_bad_features_are_named():
+    m = build(make_cfg(use_text=False))
+    b = make_batch(2)
+    del b.text_emb  # a text-free model never reads it
+    with torch.no_grad():
+        assert m(b).nocs.shape == (2, 1024, 3)
+        with pytest.raises(ValueError, match="image_features must be"):
+            m(b, image_features=torch.zeros(3, 64, 16, 16))
+    b.category_id = torch.tensor([True, False])
+    with pytest.raises(ValueError, match="batch.category_id must be"):
+        m(b)
