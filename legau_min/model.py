@@ -161,7 +161,9 @@ def mlp(dims: list[int], norm: bool = True) -> nn.Sequential:
 def fourier_features(x: torch.Tensor, n_freqs: int) -> torch.Tensor:
     """x: (..., d) -> (..., d * 2 * n_freqs): sin and cos of pi 2^k x for k < n_freqs (NeRF's encoding).
 
-    Inputs are expected in about [-1, 1]; the lowest frequency then sees half a period over the range.
+    Inputs are O(1): texel centres in [-1, 1] (twice the canonical coordinate), local token centres in units
+    of point_scale (a few units across an object). The lowest frequency varies slowly over either range,
+    the highest (2^(n_freqs-1) pi) resolves a small fraction of it.
     """
     freqs = math.pi * 2.0 ** torch.arange(n_freqs, dtype=x.dtype, device=x.device)  # (F,)
     a = x[..., None] * freqs  # (..., d, F)
@@ -735,6 +737,9 @@ class LEGAU(nn.Module):
         return sum(p.numel() for p in ps if p.requires_grad == trainable)
 
     def forward(self, batch, image_features: torch.Tensor | None = None) -> LEGAUOutput:
+        """batch: rgb (B, 3, H, W), points (B, N, 3), uv (B, N, 2), category_id (B,), text_emb (B, T, D)
+        (checked by `check_batch`); image_features: optional (B, C_img, H', W') encoder output for batch.rgb.
+        Returns a LEGAUOutput (shapes in its definition)."""
         cfg = self.cfg
         check_batch(batch, cfg, image_features)
         rgb, points, uv = batch.rgb, batch.points, batch.uv
