@@ -73,7 +73,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from .geometry import check_intrinsics, quat_to_matrix
+from .geometry import check_intrinsics
 
 # --- constants (gsplat 1.5.3, GUIDE section 3) ----------------------------------------------------------
 
@@ -83,6 +83,7 @@ T_MIN = 1e-4  # a pixel stops before the Gaussian that would bring its transmitt
 SIGMA_EXTENT = 3.33  # box half-side in standard deviations: beyond it alpha < 1/255 even at opacity 1
 FOV_CLAMP = 0.3  # the Jacobian's x/z, y/z are clamped to the frustum widened by 0.3 tan(half fov)
 COMPENSATION_MIN_RATIO = 1e-6  # det / det_blurred is clamped here before its square root (finite gradient)
+DEPTH_SLABS = 4  # the fast path lists pairs slab by slab (depth quantiles), skipping pixels already opaque
 
 
 class RasterOutput(NamedTuple):
@@ -193,17 +194,29 @@ class Projection(NamedTuple):
 
 def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
     """(..., 4) w-first quaternions (any norm; zero means identity) and (..., 3) scales -> (..., 3, 3) R S S^T R^T."""
-    M = _rot_scale(quats, scales)
+    RS = _rot_scale(quats, scales)
+    M = torch.stack([torch.stack(row, -1) for row in RS], -2)
     return M @ M.transpose(-1, -2)
 
 
-def _rot_scale(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """R S (..., 3, 3): the rotation's columns times the scales, so that covariance = (R S)(R S)^T."""
-    zero = quats.norm(dim=-1, keepdim=True) < 1e-12
-    identity = torch.zeros_like(quats)
-    identity[..., 0] = 1.0
-    q = torch.where(zero, identity, quats)  # a zero quaternion would be 0/0 in the normalisation
-    return quat_to_matrix(q) * scales[..., None, :]
+def _rot_scale(quats: torch.Tensor, scales: torch.Tensor) -> list[list[torch.Tensor]]:
+    """The entries of R S as a 3 x 3 nested list of (...) tensors: rotation column k times scale k.
+
+    The quaternion is normalised here, with the gradient through the normalisation; a zero quaternion
+    (0/0) is taken as the identity and gets zero gradient. Entries are kept as separate tensors because on
+    a CPU elementwise work on contiguous (B, N) arrays is several times faster than batched 3 x 3 matmuls.
+    """
+    n = quats.norm(dim=-1)
+    zero = n < 1e-12
+    q = torch.where(zero[..., None], 0, quats / torch.where(zero, torch.ones_like(n), n)[..., None])
+    w, x, y, z = q.unbind(-1)
+    w = torch.where(zero, torch.ones_like(w), w)
+    sx, sy, sz = scales.unbind(-1)
+    return [
+        [(1 - 2 * (y * y + z * z)) * sx, 2 * (x * y - w * z) * sy, 2 * (x * z + w * y) * sz],
+        [2 * (x * y + w * z) * sx, (1 - 2 * (x * x + z * z)) * sy, 2 * (y * z - w * x) * sz],
+        [2 * (x * z - w * y) * sx, 2 * (y * z + w * x) * sy, (1 - 2 * (x * x + y * y)) * sz],
+    ]
 
 
 def project_gaussians(
@@ -223,30 +236,30 @@ def project_gaussians(
 
     means (B, N, 3), quats (B, N, 4), scales (B, N, 3), opacities (B, N), viewmat (B, 4, 4), K (B, 3, 3).
     """
-    Rv, tv = viewmat[:, None, :3, :3], viewmat[:, None, :3, 3]  # (B, 1, 3, 3), (B, 1, 3)
-    mc = (Rv @ means[..., None])[..., 0] + tv  # camera-frame centres (B, N, 3)
-    x, y, z = mc.unbind(-1)
+    # Every 3 x 3 product is written out entry by entry on (B, N) arrays (see `_rot_scale` for why).
+    Rv = [[viewmat[:, i, j, None] for j in range(3)] for i in range(3)]  # (B, 1) each: broadcast over N
+    tv = [viewmat[:, i, 3, None] for i in range(3)]
+    m = means.unbind(-1)
+    x, y, z = (Rv[i][0] * m[0] + Rv[i][1] * m[1] + Rv[i][2] * m[2] + tv[i] for i in range(3))  # camera frame
     fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]  # (B, 1) so they broadcast over N
     cx, cy = K[:, 0, 2, None], K[:, 1, 2, None]
     in_front = z > near_plane
     zs = torch.where(in_front, z, torch.ones_like(z))  # culled Gaussians must not divide by ~0 (NaN grads)
 
-    # The perspective Jacobian, at x/z, y/z clamped to the frustum widened by 30% (gsplat's clamp): a
-    # Gaussian far outside the view would otherwise be smeared into a huge ellipse across the image.
+    # The perspective Jacobian J = [[fx/z, 0, -fx (x/z)/z], [0, fy/z, -fy (y/z)/z]], at x/z, y/z clamped to
+    # the frustum widened by 30% (gsplat's clamp): a Gaussian far outside the view would otherwise be
+    # smeared into a huge ellipse across the image.
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
     xz = torch.minimum(torch.maximum(x / zs, -(cx / fx + FOV_CLAMP * tan_x)), (width - cx) / fx + FOV_CLAMP * tan_x)
     yz = torch.minimum(torch.maximum(y / zs, -(cy / fy + FOV_CLAMP * tan_y)), (height - cy) / fy + FOV_CLAMP * tan_y)
-    zero = torch.zeros_like(zs)
-    J = torch.stack(
-        [
-            torch.stack([fx / zs, zero, -fx * xz / zs], -1),
-            torch.stack([zero, fy / zs, -fy * yz / zs], -1),
-        ],
-        -2,
-    )  # (B, N, 2, 3)
-    T = J @ Rv @ _rot_scale(quats, scales)  # (B, N, 2, 3): cov2d = J Rv R S S^T R^T Rv^T J^T = T T^T
-    cov = T @ T.transpose(-1, -2)
-    a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
+    RS = _rot_scale(quats, scales)
+    M = [[Rv[i][0] * RS[0][k] + Rv[i][1] * RS[1][k] + Rv[i][2] * RS[2][k] for k in range(3)] for i in range(3)]
+    j00, j02, j11, j12 = fx / zs, -fx * xz / zs, fy / zs, -fy * yz / zs
+    T0 = [j00 * M[0][k] + j02 * M[2][k] for k in range(3)]  # the rows of T = J Rv R S; cov2d = T T^T
+    T1 = [j11 * M[1][k] + j12 * M[2][k] for k in range(3)]
+    a = T0[0] * T0[0] + T0[1] * T0[1] + T0[2] * T0[2]
+    b = T0[0] * T1[0] + T0[1] * T1[1] + T0[2] * T1[2]
+    c = T1[0] * T1[0] + T1[1] * T1[1] + T1[2] * T1[2]
     det_orig = a * c - b * b
     a, c = a + eps2d, c + eps2d  # the low-pass: every Gaussian covers at least ~a pixel
     det = a * c - b * b
@@ -391,12 +404,14 @@ def rasterize_tiles(
 class Runs(NamedTuple):
     """Rows of the drawn Gaussians' alpha >= 1/255 ellipses: R runs of consecutive pixels, over all renders.
 
-    Gaussians are numbered by their position in `order` (front to back per render, culled ones left out).
+    Gaussians are numbered by their position in `order`: culled ones left out, the others front to back per
+    render and grouped into depth slabs (slab-major; within a slab, render by render).
     The float tables give a pair's alpha = min(0.999, o_row exp(-a_coef e^2)), e = centre - (column + 0.5).
     """
 
     order: torch.Tensor  # (G,) int64 flat (B * N) index of the g-th drawn Gaussian
     inverse: torch.Tensor  # (B * N,) int64 position of each Gaussian in `order` (G if it is not drawn)
+    slab_runs: torch.Tensor  # (DEPTH_SLABS,) int64 first run of each depth slab
     gauss: torch.Tensor  # (R,) int64 Gaussian (position in `order`) of each run
     x0: torch.Tensor  # (R,) int64 first column
     x1: torch.Tensor  # (R,) int64 one past the last column (x1 <= x0: an empty run)
@@ -432,9 +447,18 @@ def _ellipse_runs(proj: Projection, width: int, height: int) -> Runs:
     """
     B, N = proj.depths.shape
     with torch.no_grad():
-        depth_order = torch.argsort(proj.depths, dim=1)  # (B, N) front to back within each render
-        flat = (depth_order + N * torch.arange(B)[:, None]).reshape(-1)
-        order = flat[(proj.radii.reshape(-1, 2).index_select(0, flat) > 0).any(-1)]
+        # Front to back within each render, culled Gaussians left out, then grouped into DEPTH_SLABS slabs
+        # (the k-th quantile of each render's depth order, all renders together): slab-major order.
+        depth_order = torch.argsort(proj.depths, dim=1)  # (B, N)
+        drawn = (proj.radii.reshape(B, N, 2).gather(1, depth_order[..., None].expand(B, N, 2)) > 0).any(-1)
+        rank = torch.cumsum(drawn, 1) - 1  # position among the render's drawn Gaussians
+        slab = rank * DEPTH_SLABS // drawn.sum(1, keepdim=True).clamp(min=1)
+        flat = (depth_order + N * torch.arange(B)[:, None]).reshape(-1)[drawn.reshape(-1)]
+        slab = slab.reshape(-1)[drawn.reshape(-1)]
+        order = flat.index_select(0, torch.sort(slab, stable=True).indices)
+        slab_starts = torch.cumsum(torch.bincount(slab, minlength=DEPTH_SLABS), 0) - torch.bincount(
+            slab, minlength=DEPTH_SLABS
+        )
         inverse = torch.full((B * N,), len(order), dtype=torch.long).scatter_(0, order, torch.arange(len(order)))
     per_gauss = torch.cat([proj.means2d, proj.cov2d, proj.opacities[..., None]], -1).reshape(B * N, 6)
     mx, my, sxx, sxy, syy, o = _Take.apply(per_gauss, order, inverse).unbind(-1)  # (G,) each, depth order
@@ -463,7 +487,8 @@ def _ellipse_runs(proj: Projection, width: int, height: int) -> Runs:
         x0 = torch.ceil(centre - hx - 0.5 - tol).clamp(0, width).long()
         x1 = (torch.floor(centre + hx - 0.5 + tol).clamp(-1, width - 1) + 1).long()
         x1 = torch.where(Lr >= 0, x1, x0)  # a row the ellipse does not reach is empty
-    return Runs(order, inverse, gauss, x0, x1, pixel0, centre, a_row, o_row)
+    slab_runs = torch.searchsorted(gauss, slab_starts)  # first run of each slab (runs are Gaussian-major)
+    return Runs(order, inverse, slab_runs, gauss, x0, x1, pixel0, centre, a_row, o_row)
 
 
 class Pairs(NamedTuple):
@@ -485,37 +510,55 @@ class Pairs(NamedTuple):
 def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
     """List, skip, sort and stop: the pairs that carry weight, in compositing order.
 
-    Runs are listed Gaussian by Gaussian in depth order, so one stable sort by pixel leaves each pixel's
-    pairs front to back; alpha < 1/255 is dropped and each pixel's list is cut before its transmittance
-    would reach 1e-4. Also builds the CSR structures that `_Composite` needs (the transposed one only if
-    `transpose`, i.e. when a backward pass will need it). Indices are int32 when they fit (faster).
+    Pairs are listed slab by slab (depth quantiles, front first). A pixel whose transmittance has already
+    reached 1e-4 in the earlier slabs gets no more pairs (the stop would cut every later pair anyway: this
+    exact occlusion culling skips about half of the pairs of a dense scene before the sort), and a run
+    with no live pixel is not even expanded. Pairs with alpha < 1/255 are dropped. The list is Gaussian
+    major in `Runs.order`, i.e. front to back per render, so one stable sort by pixel leaves each pixel's
+    pairs front to back; each pixel's list is then cut before its transmittance would reach 1e-4. Also
+    builds the CSR structures that `_Composite` needs (the transposed one only if `transpose`, i.e. when a
+    backward pass will need it). Indices are int32 when they fit (faster).
     """
-    nx = (runs.x1 - runs.x0).clamp(min=0)
-    n_listed = int(nx.sum())
-    idx = torch.int32 if max(n_listed, n_pixels) < 2**31 - 1 else torch.int64
-    nx = nx.to(idx)
+    nx_all = (runs.x1 - runs.x0).clamp(min=0)
+    idx = torch.int32 if max(int(nx_all.sum()), n_pixels) < 2**31 - 1 else torch.int64
+    nx_all = nx_all.to(idx)
+    bounds = runs.slab_runs.tolist() + [len(nx_all)]
+    x0, start = runs.x0.to(idx), (runs.pixel0 + runs.x0).to(idx)
+    tables = torch.stack([runs.centre, runs.a_coef, runs.o_row], 1)
+    log_T = torch.zeros(n_pixels, dtype=torch.float64)  # per pixel: sum of log(1 - alpha) of earlier slabs
+    pieces = []
+    for s in range(len(bounds) - 1):
+        rid = torch.arange(bounds[s], bounds[s + 1], dtype=idx)
+        nx = nx_all[bounds[s] : bounds[s + 1]]
+        alive = None
+        if s > 0:  # drop the runs whose pixels are all finished
+            alive = log_T > math.log(T_MIN)
+            alive_before = torch.cat([alive.new_zeros(1, dtype=idx), torch.cumsum(alive, 0, dtype=idx)])
+            first = start.index_select(0, rid)
+            n_alive = alive_before.index_select(0, first + nx) - alive_before.index_select(0, first)
+            live = torch.nonzero(n_alive > 0)[:, 0]
+            rid, nx = rid.index_select(0, live), nx.index_select(0, live)
+        run, col, pixel, alpha = _expand_runs(rid, nx, x0, start, tables)
+        ok = alpha >= ALPHA_MIN
+        if alive is not None:
+            ok &= alive.index_select(0, pixel)
+        ok = torch.nonzero(ok)[:, 0]
+        run, col, pixel, alpha = (x.index_select(0, ok) for x in (run, col, pixel, alpha))
+        alpha = alpha.clamp(max=ALPHA_MAX)
+        if s < len(bounds) - 2:
+            log_T.index_add_(0, pixel, torch.log1p(-alpha).double())
+        pieces.append((run, col, pixel, alpha))
+    run, col, pixel, alpha = (torch.cat(x) for x in zip(*pieces))
 
-    # Expand each run into its pixels: the j-th pair of run r is column x0 + j, so both the column and the
-    # pixel are "a per-run base + the pair's position in the list" (one gather each).
-    run = torch.repeat_interleave(torch.arange(len(nx), dtype=idx), nx)
-    position = torch.arange(n_listed, dtype=idx)
-    first = torch.cumsum(nx, 0, dtype=idx) - nx
-    bases = torch.stack([runs.x0.to(idx) - first, (runs.pixel0 + runs.x0).to(idx) - first], 1)
-    bases = bases.index_select(0, run)
-    col, pixel = bases[:, 0] + position, bases[:, 1] + position
-    tables = torch.stack([runs.centre, runs.a_coef, runs.o_row], 1).index_select(0, run)
-    e = tables[:, 0] - (col + 0.5)
-    alpha = tables[:, 2] * torch.exp(-tables[:, 1] * e * e)
-
-    # The alpha skip (failing pairs get a sentinel key that sorts last), then a stable sort by pixel.
-    key, perm = torch.sort(torch.where(alpha >= ALPHA_MIN, pixel, n_pixels), stable=True)
-    alpha = alpha.index_select(0, perm).clamp(max=ALPHA_MAX)
+    # One stable sort by pixel keeps each pixel's pairs front to back.
+    key, perm = torch.sort(pixel, stable=True)
+    alpha = alpha.index_select(0, perm)
 
     # The stop: keep a pair while the transmittance after it stays above T_MIN (a prefix per pixel).
-    counts = torch.bincount(key, minlength=n_pixels + 1)
+    counts = torch.bincount(key, minlength=n_pixels)
     seg_start = (torch.cumsum(counts, 0) - counts).index_select(0, key)
     log_T = _segment_cumsum(torch.log1p(-alpha).double(), seg_start)
-    keep = torch.nonzero((key < n_pixels) & (log_T > math.log(T_MIN)))[:, 0]
+    keep = torch.nonzero(log_T > math.log(T_MIN))[:, 0]
     listed = perm.index_select(0, keep)  # position of each kept pair in the listing order
     pixel = key.index_select(0, keep)
     run, col = run.index_select(0, listed), col.index_select(0, listed)
@@ -533,6 +576,25 @@ def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
         t_counts = torch.bincount(gauss, minlength=len(runs.order))
         t_crow = torch.cat([pixel.new_zeros(1), torch.cumsum(t_counts, 0).to(idx)])
     return Pairs(run, col, gauss, seg_start, seg_end, crow, t_order, t_crow, t_pixel)
+
+
+def _expand_runs(rid: torch.Tensor, nx: torch.Tensor, x0: torch.Tensor, start: torch.Tensor, tables: torch.Tensor):
+    """Every pixel of the runs `rid` (nx pixels each): (run, col, pixel, unclamped alpha) per pair.
+
+    x0, start (R,): each run's first column and first flat pixel; tables (R, 3): (centre, a_coef, o_row).
+    The j-th pair of run r is column x0 + j, so the column and the pixel are "a per-run base + the pair's
+    position in the list" (one gather each).
+    """
+    local = torch.repeat_interleave(torch.arange(len(rid), dtype=rid.dtype), nx)  # index into rid of each pair
+    run = rid.index_select(0, local)
+    first = torch.cumsum(nx, 0, dtype=nx.dtype) - nx
+    bases = torch.stack([x0.index_select(0, rid) - first, start.index_select(0, rid) - first], 1)
+    bases = bases.index_select(0, local)
+    position = torch.arange(len(run), dtype=rid.dtype)
+    col, pixel = bases[:, 0] + position, bases[:, 1] + position
+    tables = tables.index_select(0, run)
+    e = tables[:, 0] - (col + 0.5)
+    return run, col, pixel, tables[:, 2] * torch.exp(-tables[:, 1] * e * e)
 
 
 def _segment_cumsum(x: torch.Tensor, seg_start: torch.Tensor) -> torch.Tensor:
