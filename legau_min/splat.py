@@ -40,7 +40,9 @@ renderer in tests/test_splat.py):
 - `rasterize`, the fast path used everywhere else. Most of a splatter's time goes into finding the pairs,
   so it lists only the pixel centres where alpha >= 1/255 can hold: each Gaussian's ellipse
   sigma <= log(255 o), row by row, each row a run of consecutive pixels whose ends are solved in closed
-  form (`_ellipse_runs`; about half the pixels of the 3.33-sigma box). One stable sort by pixel of pairs
+  form (`_ellipse_runs`; about half the pixels of the 3.33-sigma box). The pairs are listed in 4 depth
+  slabs, front first, and a pixel that is already opaque (T <= 1e-4) gets no pairs from later slabs
+  (exact: the stop would cut them; it halves a dense scene's pairs). One stable sort by pixel of pairs
   listed in depth order gives every pixel's list front to back; the transmittance is a segmented
   cumulative sum of log(1 - alpha) in float64; the stop is applied; the kept pairs' weights (`_Weights`)
   and the compositing of all C + 2 channels (colour, depth, and a channel of ones whose sum is alpha) as

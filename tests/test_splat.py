@@ -175,13 +175,24 @@ def test_fast_path_matches_tiled_reference_values_and_grads():
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
 
 
-def test_image_does_not_depend_on_tile_size():
+def test_image_does_not_depend_on_tile_size_or_depth_slabs(monkeypatch):
     args = random_scene(7, N=80, W=33, H=29)
     ref = rasterize_tiles(*args, 33, 29, tile_size=16)
     for ts in (3, 5, 64):
         out = rasterize_tiles(*args, 33, 29, tile_size=ts)
         torch.testing.assert_close(out.color, ref.color, rtol=0, atol=1e-12)
         torch.testing.assert_close(rasterize(*args, 33, 29, tile_size=ts).color, ref.color, rtol=0, atol=1e-12)
+    # the fast path's occlusion culling by depth slabs is exact: any number of slabs, the same image
+    dense = random_scene(8, N=250, W=20, H=18, spread=0.3)
+    dense = dense[:2] + (dense[2] * 2, torch.ones(250, dtype=F64)) + dense[4:]  # opaque: many pixels stop
+    images = []
+    for slabs in (1, 3, 4, 9):
+        monkeypatch.setattr(splat, "DEPTH_SLABS", slabs)
+        images.append(rasterize(*dense, 20, 18))
+    assert (images[0].alpha > 1 - 1e-3).float().mean() > 0.1
+    for out in images[1:]:
+        torch.testing.assert_close(out.color, images[0].color, rtol=0, atol=1e-12)
+        torch.testing.assert_close(out.depth, images[0].depth, rtol=0, atol=1e-12)
 
 
 # --- projection details --------------------------------------------------------------------------------------
