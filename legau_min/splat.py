@@ -506,6 +506,7 @@ class Pairs(NamedTuple):
     t_order: torch.Tensor | None  # (M,) the pairs in Gaussian-major order (pixel ascending): W^T's entries
     t_crow: torch.Tensor | None  # (G + 1,) CSR row pointers of the transposed (Gaussians x pixels) matrix
     t_pixel: torch.Tensor | None  # (M,) pixel of each pair, in the transposed order (None: no backward)
+    n_expanded: int  # pairs expanded from the runs (after the depth-slab culling, before the alpha skip)
 
 
 @torch.no_grad()
@@ -528,7 +529,7 @@ def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
     x0, start = runs.x0.to(idx), (runs.pixel0 + runs.x0).to(idx)
     tables = torch.stack([runs.centre, runs.a_coef, runs.o_row], 1)
     log_T = torch.zeros(n_pixels, dtype=torch.float64)  # per pixel: sum of log(1 - alpha) of earlier slabs
-    pieces = []
+    pieces, n_skipped = [], 0
     for s in range(len(bounds) - 1):
         rid = torch.arange(bounds[s], bounds[s + 1], dtype=idx)
         nx = nx_all[bounds[s] : bounds[s + 1]]
@@ -545,11 +546,13 @@ def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
         if alive is not None:
             ok &= alive.index_select(0, pixel)
         ok = torch.nonzero(ok)[:, 0]
+        n_skipped += len(run) - len(ok)
         run, col, pixel, alpha = (x.index_select(0, ok) for x in (run, col, pixel, alpha))
         alpha = alpha.clamp(max=ALPHA_MAX)
         if s < len(bounds) - 2:
             log_T.index_add_(0, pixel, torch.log1p(-alpha).double())
         pieces.append((run, col, pixel, alpha))
+    n_expanded = sum(len(p[0]) for p in pieces) + n_skipped
     run, col, pixel, alpha = (torch.cat(x) for x in zip(*pieces))
 
     # One stable sort by pixel keeps each pixel's pairs front to back.
@@ -577,7 +580,7 @@ def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
         t_pixel = pixel.index_select(0, t_order)
         t_counts = torch.bincount(gauss, minlength=len(runs.order))
         t_crow = torch.cat([pixel.new_zeros(1), torch.cumsum(t_counts, 0).to(idx)])
-    return Pairs(run, col, gauss, seg_start, seg_end, crow, t_order, t_crow, t_pixel)
+    return Pairs(run, col, gauss, seg_start, seg_end, crow, t_order, t_crow, t_pixel, n_expanded)
 
 
 def _expand_runs(rid: torch.Tensor, nx: torch.Tensor, x0: torch.Tensor, start: torch.Tensor, tables: torch.Tensor):
@@ -908,14 +911,15 @@ def _bench_case(n, res, channels, batch, repeats):
 
 
 def _pair_counts(args, res):
-    """(listed, composited) (Gaussian, pixel) pairs of a scene, batched (args[0] is (B, N, 3)) or not."""
+    """(Gaussian, pixel) pair counts of a scene (batched, args[0] (B, N, 3), or not): (in the ellipses,
+    expanded after the depth-slab culling, composited)."""
     with torch.no_grad():
         b = list(args) if args[0].ndim == 3 else [x[None] for x in args]
         proj = project_gaussians(*b[:4], b[5], b[6], res, res)
         runs = _ellipse_runs(proj, res, res)
-        listed = int((runs.x1 - runs.x0).clamp(min=0).sum())
-        kept = len(_pixel_pairs(runs, b[0].shape[0] * res * res, transpose=False).run)
-    return listed, kept
+        in_ellipses = int((runs.x1 - runs.x0).clamp(min=0).sum())
+        pairs = _pixel_pairs(runs, b[0].shape[0] * res * res, transpose=False)
+    return in_ellipses, pairs.n_expanded, len(pairs.run)
 
 
 def _rss_kib(field: str) -> int:
@@ -983,7 +987,8 @@ def bench_main(argv=None) -> int:
     print(f"bench-splat: torch {torch.__version__}, {_os.cpu_count()} CPUs, load average {load:.2f} at start")
     print(f"scene: legau_min.splat.bench_scene (see its docstring); medians of {a.repeats} runs (min in brackets)")
     print("fwd = rasterize under no_grad; fwd+bwd = rasterize + backward of color.sum() + depth.sum()")
-    print("pairs: (Gaussian, pixel) pairs listed / composited; mem: peak RSS growth of one fwd+bwd (1 thread)\n")
+    print("pairs: (Gaussian, pixel) pairs expanded (after the depth-slab culling) / composited (after the")
+    print("alpha skip and the transmittance stop); mem: peak resident-memory growth of one fwd+bwd (1 thread)\n")
     header = f"{'N':>6} {'px':>4} {'C':>3} {'thr':>3} {'fwd ms':>15} {'fwd+bwd ms':>15} {'pairs':>17} {'mem MiB':>8}"
     print(header)
     print("-" * len(header))
@@ -993,7 +998,7 @@ def bench_main(argv=None) -> int:
                 mem = float("nan") if a.no_memory else _peak_memory(n, res, channels, 1)
                 for threads in a.threads:
                     torch.set_num_threads(threads)
-                    (fm, fmin), (bm, bmin), (listed, kept) = _bench_case(n, res, channels, 1, a.repeats)
+                    (fm, fmin), (bm, bmin), (_, listed, kept) = _bench_case(n, res, channels, 1, a.repeats)
                     print(f"{n:>6} {res:>4} {channels:>3} {threads:>3} {fm * 1e3:>7.1f} [{fmin * 1e3:>5.1f}]"
                           f" {bm * 1e3:>7.1f} [{bmin * 1e3:>5.1f}] {listed:>8}/{kept:<8} {mem:>8.1f}", flush=True)  # fmt: skip
     if not a.no_batched:
@@ -1004,7 +1009,7 @@ def bench_main(argv=None) -> int:
             mem = float("nan") if a.no_memory else _peak_memory(n, a.batch_res, 19, a.batch)
             for threads in a.threads:
                 torch.set_num_threads(threads)
-                (fm, fmin), (bm, bmin), (listed, kept) = _bench_case(n, a.batch_res, 19, a.batch, a.repeats)
+                (fm, fmin), (bm, bmin), (_, listed, kept) = _bench_case(n, a.batch_res, 19, a.batch, a.repeats)
                 print(f"{n:>6} {a.batch_res:>4} {19:>3} {threads:>3} {fm * 1e3:>7.1f} [{fmin * 1e3:>5.1f}]"
                       f" {bm * 1e3:>7.1f} [{bmin * 1e3:>5.1f}] {listed:>8}/{kept:<8} {mem:>8.1f}", flush=True)  # fmt: skip
     load = _os.getloadavg()[0] if hasattr(_os, "getloadavg") else float("nan")
