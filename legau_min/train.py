@@ -79,6 +79,7 @@ class TrainConfig:
     val_samples: int = 240  # held-out samples per validation (evenly spaced over the val split)
     log_every: int = 10  # write a JSON line (and refresh the bar) every this many steps
     ckpt_every: int = 100  # write last.pt every this many steps
+    max_minutes: float = 0.0  # stop (and save) once training time exceeds this, a guard for a budget (0 = off)
     cache: bool = True  # write the feature caches beside the dataset (never for the shipped data_samples)
     progress: bool = True  # tqdm progress bar
     weights: LossWeights = field(default_factory=lambda: LossWeights(feature_grad_to_geometry=True))  # loss weights
@@ -615,6 +616,9 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
                 bar.update(1)
                 if callback is not None:
                     callback(step, res)
+                if tc.max_minutes and elapsed > 60 * tc.max_minutes and step < tc.steps:
+                    log(f"\ntime budget of {tc.max_minutes} min reached at step {step}: stopping")
+                    raise KeyboardInterrupt
                 if step % tc.ckpt_every == 0:
                     save(last, step)
                 if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
@@ -638,6 +642,7 @@ def export_model(src, dst) -> None:
     blob = read_checkpoint(src)
     blob["optimizer"] = None
     path = Path(dst)
+    path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
     with os.fdopen(fd, "wb") as f:
         torch.save(blob, f)
@@ -681,12 +686,19 @@ def main(argv=None) -> int:
     ap.add_argument("--val-samples", type=int, default=d.val_samples, help="held-out samples per validation")
     ap.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between last.pt writes")
     ap.add_argument("--log-every", type=int, default=d.log_every, help="steps between log lines")
+    ap.add_argument(
+        "--max-minutes", type=float, default=d.max_minutes, help="stop and save after this much training time"
+    )
     ap.add_argument("--no-cache", action="store_true", help="do not write feature caches beside the dataset")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
+    ap.add_argument("--export", default=None, help="after training, copy last.pt without optimiser state here")
     a = ap.parse_args(argv)
     tc = _tc_from_args(a, out=a.out, val_every=a.val_every, val_samples=a.val_samples, ckpt_every=a.ckpt_every,
-                       log_every=a.log_every, cache=not a.no_cache, progress=not a.no_progress)  # fmt: skip
+                       log_every=a.log_every, max_minutes=a.max_minutes, cache=not a.no_cache, progress=not a.no_progress)  # fmt: skip
     r = train(tc, resume=a.resume)
+    if a.export and not r["interrupted"]:
+        export_model(r["last"], a.export)
+        print(f"exported {r['last']} to {a.export}")
     return 130 if r["interrupted"] else 0
 
 
