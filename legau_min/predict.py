@@ -283,7 +283,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"])
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
-    ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply")
+    ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     truth = None
@@ -331,6 +331,7 @@ def main(argv=None) -> int:
         from .splat import save_ply
 
         g = p.gaussians
-        save_ply(out / "gaussians.ply", g["means"], g["quats"], g["scales"], g["opacities"], g["colors"])
+        cols = g["colors"] if g["features"] is None else np.concatenate([g["colors"], g["features"]], 1)
+        save_ply(out / "gaussians.ply", g["means"], g["quats"], g["scales"], g["opacities"], cols)
         print(f"wrote {out / 'gaussians.ply'}")
     return 0

@@ -117,3 +117,19 @@ def test_bad_checkpoints(tmp_path, model, sample):
     a = predict(p, **args(sample), category="bottle")
     b = predict(model, **args(sample), category="bottle")
     assert np.allclose(a.R, b.R, atol=1e-6) and np.allclose(a.t, b.t, atol=1e-7)
+
+
+def test_cli_writes_json_figure_and_ply(tmp_path, model):
+    import json
+
+    from legau_min.predict import main
+    from legau_min.splat import load_ply
+
+    ck = tmp_path / "m.pt"
+    save_checkpoint(ck, model, step=0)
+    assert main(["--checkpoint", str(ck), "--index", "7", "--out", str(tmp_path / "o"), "--ply"]) == 0
+    rec = json.loads((tmp_path / "o" / "prediction.json").read_text())
+    assert np.allclose(np.array(rec["R"]).T @ np.array(rec["R"]), np.eye(3), atol=1e-5)
+    assert (tmp_path / "o" / "predict.png").stat().st_size > 1000
+    means, quats, scales, opacities, colors = load_ply(tmp_path / "o" / "gaussians.ply")
+    assert len(means) == model.cfg.n_gaussians and colors.shape[1] == 3 + model.cfg.feature_dim
