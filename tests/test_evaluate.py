@@ -128,3 +128,29 @@ def test_chamfer_fast_equals_the_reference():
         assert chamfer_fast(a, b) == pytest.approx(float(chamfer_l1(a, b)), rel=1e-5)
     with pytest.raises(ValueError, match="non-empty"):
         chamfer_fast(np.zeros((0, 3)), np.zeros((4, 3)))
+
+
+def test_cli_on_samples_and_on_meshes(tmp_path, capsys):
+    from legau_min.encoder import load_image_encoder
+    from legau_min.evaluate import main
+    from legau_min.model import LEGAU, Config
+    from legau_min.train import save_checkpoint
+
+    torch.manual_seed(0)
+    ck = tmp_path / "m.pt"
+    save_checkpoint(ck, LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()), step=5)
+    assert (
+        main(
+            ["--checkpoint", str(ck), "--max-samples", "12", "--pose-from", "nocs", "--json", str(tmp_path / "e.json")]
+        )
+        == 0
+    )
+    j = json.loads((tmp_path / "e.json").read_text())
+    assert j["overall"]["n"] == 12 and j["meta"]["pose_from"] == "nocs" and "VUS@5deg2cm" in j["overall"]
+    assert "AUC@IoU50" in capsys.readouterr().out
+    mesh_dir = tmp_path / "meshes"
+    mesh_dir.mkdir()
+    trimesh.creation.cylinder(radius=0.03, height=0.1, sections=24).export(mesh_dir / "a.obj")
+    assert main(["--checkpoint", str(ck), "--meshes", str(mesh_dir), "--category", "can", "--samples", "2",
+                 "--size", "0.15", "--json", str(tmp_path / "m.json")]) == 0  # fmt: skip
+    assert json.loads((tmp_path / "m.json").read_text())["overall"]["n"] == 2
