@@ -527,7 +527,7 @@ def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
     nx_all = nx_all.to(idx)
     bounds = runs.slab_runs.tolist() + [len(nx_all)]
     x0, start = runs.x0.to(idx), (runs.pixel0 + runs.x0).to(idx)
-    tables = torch.stack([runs.centre, runs.a_coef, runs.o_row], 1)
+    tables = (runs.centre, runs.a_coef, runs.o_row)
     log_T = torch.zeros(n_pixels, dtype=torch.float64)  # per pixel: sum of log(1 - alpha) of earlier slabs
     pieces, n_skipped = [], 0
     for s in range(len(bounds) - 1):
@@ -583,23 +583,23 @@ def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
     return Pairs(run, col, gauss, seg_start, seg_end, crow, t_order, t_crow, t_pixel, n_expanded)
 
 
-def _expand_runs(rid: torch.Tensor, nx: torch.Tensor, x0: torch.Tensor, start: torch.Tensor, tables: torch.Tensor):
+def _expand_runs(rid: torch.Tensor, nx: torch.Tensor, x0: torch.Tensor, start: torch.Tensor, tables: tuple):
     """Every pixel of the runs `rid` (nx pixels each): (run, col, pixel, unclamped alpha) per pair.
 
-    x0, start (R,): each run's first column and first flat pixel; tables (R, 3): (centre, a_coef, o_row).
+    x0, start (R,): each run's first column and first flat pixel; tables: (centre, a_coef, o_row), (R,) each.
     The j-th pair of run r is column x0 + j, so the column and the pixel are "a per-run base + the pair's
     position in the list" (one gather each).
     """
     local = torch.repeat_interleave(torch.arange(len(rid), dtype=rid.dtype), nx)  # index into rid of each pair
     run = rid.index_select(0, local)
     first = torch.cumsum(nx, 0, dtype=nx.dtype) - nx
-    bases = torch.stack([x0.index_select(0, rid) - first, start.index_select(0, rid) - first], 1)
-    bases = bases.index_select(0, local)
     position = torch.arange(len(run), dtype=rid.dtype)
-    col, pixel = bases[:, 0] + position, bases[:, 1] + position
-    tables = tables.index_select(0, run)
-    e = tables[:, 0] - (col + 0.5)
-    return run, col, pixel, tables[:, 2] * torch.exp(-tables[:, 1] * e * e)
+    # 1D gathers throughout: on a CPU a (M, 3) row gather is ~1.7x slower than three column gathers.
+    col = (x0.index_select(0, rid) - first).index_select(0, local) + position
+    pixel = (start.index_select(0, rid) - first).index_select(0, local) + position
+    centre, a_coef, o_row = (t.index_select(0, run) for t in tables)
+    e = centre - (col + 0.5)
+    return run, col, pixel, o_row * torch.exp(-a_coef * e * e)
 
 
 def _segment_cumsum(x: torch.Tensor, seg_start: torch.Tensor) -> torch.Tensor:
