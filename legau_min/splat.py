@@ -49,7 +49,7 @@ renderer in tests/test_splat.py):
   one sparse (pixels x Gaussians) CSR product (`_Composite`) have hand-written backward passes.
   The image does not depend on `tile_size` (a pair outside a Gaussian's ellipse has alpha < 1/255 and is
   skipped in either scheme), so the fast path accepts it for the common signature and ignores it.
-  Memory grows with the number of listed pairs (120-160 bytes per pair at its peak, bench-splat), i.e. with the
+  Memory grows with the number of listed pairs (120-190 bytes per pair at its peak, bench-splat), i.e. with the
   Gaussians' total footprint in pixels summed over renders, never with N x pixels.
 
 The discrete choices (which pairs, their order, the alpha skip and the transmittance stop) are made under
