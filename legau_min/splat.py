@@ -42,7 +42,7 @@ renderer in tests/test_splat.py):
   sigma <= log(255 o), row by row, each row a run of consecutive pixels whose ends are solved in closed
   form (`_ellipse_runs`; about half the pixels of the 3.33-sigma box). The pairs are listed in 4 depth
   slabs, front first, and a pixel that is already opaque (T <= 1e-4) gets no pairs from later slabs
-  (exact: the stop would cut them; it halves a dense scene's pairs). One stable sort by pixel of pairs
+  (exact: the stop would cut them; it removes 35-55% of the bench scenes' pairs). One stable sort by pixel of pairs
   listed in depth order gives every pixel's list front to back; the transmittance is a segmented
   cumulative sum of log(1 - alpha) in float64; the stop is applied; the kept pairs' weights (`_Weights`)
   and the compositing of all C + 2 channels (colour, depth, and a channel of ones whose sum is alpha) as
