@@ -263,7 +263,7 @@ class TrainData:
         self.encoder, self.pca = encoder, pca
         write = cache and Path(root).resolve() != SAMPLES_DIR.resolve()
         key = _encoder_key(encoder, pca)
-        self.targets = torch.from_numpy(self._cached(f"feature_targets_{key}.npy", self._make_targets, write, chunk))
+        self.targets = self._cached(f"feature_targets_{key}.npy", self._make_targets, write, chunk)
         self.feats = self._cached(f"image_features_{key}.npy", self._make_features, write, chunk)
 
     def _cached(self, name: str, make, write: bool, chunk: int) -> np.ndarray:
@@ -310,7 +310,8 @@ class TrainData:
         idx = np.asarray(indices, dtype=np.int64)
         b = self.ds.batch(idx)
         feats = torch.from_numpy(np.ascontiguousarray(self.feats[idx])).float()
-        return b, feats, self.targets[b.instance_id].float()
+        targets = torch.from_numpy(np.ascontiguousarray(self.targets[b.instance_id.numpy()])).float()
+        return b, feats, targets
 
 
 # --------------------------------------------------------------------------------------------------
