@@ -22,8 +22,6 @@ linear probe, and the two commands:
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -33,6 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .categories import CATEGORY_NAMES
+from .files import atomic_write
 
 ENCODER_PATH = Path(__file__).resolve().parent.parent / "data_samples" / "image_encoder.pt"
 FILE_FORMAT = "legau_min.image_encoder"
@@ -307,18 +306,8 @@ def save_image_encoder(path, encoder: ConvEncoder, pca: FeaturePCA, meta: dict |
         "pca": {"mean": pca.mean.cpu(), "components": pca.components.cpu(), "explained": pca.explained.cpu()},
         "meta": _plain(dict(meta or {})),
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(blob, f)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it private (0600); a shipped file should be readable
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_write(path) as f:
+        torch.save(blob, f)
 
 
 def _read_file(path) -> dict:

@@ -20,12 +20,12 @@ import json
 import os
 import resource
 import statistics
-import tempfile
 import time
 from types import SimpleNamespace
 
 import torch
 
+from .files import atomic_write
 from .model import LEGAU, Config
 
 DEFAULT_BATCH = {"tiny": 2, "small": 16, "paper": 1}
@@ -213,8 +213,6 @@ def main(argv: list[str] | None = None) -> int:
         results.append(r)
     print(f"\nload average (1 min) {os.getloadavg()[0]:.2f} after the runs")
     if args.json:
-        fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(args.json)) or ".", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_write(args.json, "w") as f:
             json.dump(results, f, indent=1)
-        os.replace(tmp, args.json)
     return 0

@@ -67,14 +67,13 @@ Defined behaviour for degenerate input (no NaN in outputs or gradients):
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 import warnings
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
+from .files import atomic_write
 from .geometry import check_intrinsics
 
 # --- constants (gsplat 1.5.3, GUIDE section 3) ----------------------------------------------------------
@@ -792,16 +791,9 @@ def save_ply(path, means, quats, scales, opacities, colors) -> None:
     names = _PLY_FIELDS + [f"feat_{i}" for i in range(colors.shape[1] - 3)]
     header = ["ply", "format binary_little_endian 1.0", f"element vertex {N}"]
     header += [f"property float {n}" for n in names] + ["end_header"]
-    path = os.fspath(path)
-    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(os.path.abspath(path)), suffix=".ply.tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(("\n".join(header) + "\n").encode("ascii"))
-            f.write(data.tobytes())
-        os.replace(tmp, path)  # atomic: a reader never sees half a file
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    with atomic_write(path) as f:  # a reader never sees half a file
+        f.write(("\n".join(header) + "\n").encode("ascii"))
+        f.write(data.tobytes())
 
 
 def load_ply(path):
