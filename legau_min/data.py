@@ -111,6 +111,7 @@ class DataConfig:
     distance: tuple[float, float] = (0.45, 1.0)  # camera-to-object distance, metres
     camera: tuple[int, int, float] = (640, 480, 600.0)  # full frame width, height, focal length (px)
     crop_scale: tuple[float, float] = (1.15, 1.35)  # crop side / projected bounding-box side
+    diag: float | None = None  # a fixed metric bounding-box diagonal (metres) instead of the category's range
     min_visible: int = 40  # fewest visible pixels a sample may have (else the pose is redrawn)
     handle_min_pixels: int = 3  # a mug's handle counts as visible with at least this many visible pixels
 
@@ -119,6 +120,8 @@ class DataConfig:
             raise ValueError(f"occlusion is a fraction of samples in [0, 1], got {self.occlusion}")
         if self.depth_noise < 0:
             raise ValueError(f"depth_noise is a standard deviation in metres (>= 0), got {self.depth_noise}")
+        if self.diag is not None and not (np.isfinite(self.diag) and self.diag > 0):
+            raise ValueError(f"diag is a bounding-box diagonal in metres (> 0), got {self.diag}")
         if self.crop < 8 or self.n_points < 1 or self.sup_views < 1 or self.sup_res < 4:
             raise ValueError("crop >= 8, n_points >= 1, sup_views >= 1 and sup_res >= 4 are required")
 
@@ -194,7 +197,8 @@ def make_sample(mesh, category: str, rng: np.random.Generator, cfg: DataConfig) 
     S = cfg.crop
     extents = mesh.extents
     for _ in range(50):
-        scale = rng.uniform(*cat.diag_range)
+        scale = rng.uniform(*cat.diag_range)  # drawn even when fixed, so the rest of the stream stays the same
+        scale = scale if cfg.diag is None else cfg.diag
         R = _tabletop_rotation(rng, cfg)
         dist = rng.uniform(*cfg.distance)
         u0, v0 = rng.uniform(0.2, 0.8) * Wf, rng.uniform(0.2, 0.8) * Hf

@@ -16,10 +16,11 @@ baseline's geometry, and prints its error against the ground truth.
 from __future__ import annotations
 
 import argparse
-import os
 from pathlib import Path
 
 import numpy as np
+
+from .files import atomic_write
 
 
 def main(argv=None) -> int:
@@ -162,8 +163,7 @@ def pipeline_demo(a) -> int:
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     path = out / "demo.png"
-    tmp = out / "demo.tmp.png"
-    fig.savefig(tmp, dpi=80)
-    os.replace(tmp, path)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=80)
     print(f"wrote {path}")
     return 0

@@ -21,18 +21,15 @@ What is measured (metrics.py holds the definitions; GUIDE section 4):
 from __future__ import annotations
 
 import argparse
-import contextlib
-import dataclasses
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES
-from .metrics import METRIC_KEYS, metrics_from_errors, pose_errors
+from .files import atomic_write
+from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
 
 TABLE_KEYS = ["AUC@IoU25", "AUC@IoU50", "AUC@IoU75", "VUS@5deg2cm", "VUS@5deg5cm", "VUS@10deg2cm", "VUS@10deg5cm"]
 """The paper's table columns (Omni6DPose layout)."""
@@ -79,19 +76,6 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
     return res
 
 
-def chamfer_fast(a, b) -> float:
-    """metrics.chamfer_l1 of two point sets (N, 3), (M, 3) via torch.cdist in float32 (tested equal to it to
-    1e-5): the numpy reference broadcasts an (N, M, 3) difference and takes ~0.4 s for 2048 x 2048 points here."""
-    a = torch.as_tensor(np.asarray(a), dtype=torch.float32)
-    b = torch.as_tensor(np.asarray(b), dtype=torch.float32)
-    if a.ndim != 2 or b.ndim != 2 or a.shape[-1] != 3 or b.shape[-1] != 3 or not len(a) or not len(b):
-        raise ValueError(
-            f"chamfer_fast needs non-empty point sets (N, 3) and (M, 3), got {tuple(a.shape)}, {tuple(b.shape)}"
-        )
-    d = torch.cdist(a, b, compute_mode="donot_use_mm_for_euclid_dist")  # exact differences, no |a|^2 + |b|^2 - 2ab
-    return float(0.5 * (d.amin(1).double().mean() + d.amin(0).double().mean()))
-
-
 def medoid_surfaces(train_instances: dict, max_instances: int = 16, n_select: int = 512) -> dict[int, np.ndarray]:
     """{category id: (2048, 3) surface of that category's medoid training instance}.
 
@@ -108,7 +92,7 @@ def medoid_surfaces(train_instances: dict, max_instances: int = 16, n_select: in
             continue
         sub = surf[idx][:, :n_select]
         D = np.array(
-            [[chamfer_fast(sub[i], sub[j]) if i != j else 0.0 for j in range(len(idx))] for i in range(len(idx))]
+            [[float(chamfer_l1(sub[i], sub[j])) if i != j else 0.0 for j in range(len(idx))] for i in range(len(idx))]
         )
         out[int(c)] = surf[idx[int(np.argmin(D.sum(1)))]]
     return out
@@ -174,11 +158,11 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
         acc["index"] += list(range(n_done, n_done + len(b)))
         if "surface" in p and surfaces is not None:
             for i in range(len(b)):
-                acc["chamfer_l1"].append(chamfer_fast(p["surface"][i], surfaces[i]))
+                acc["chamfer_l1"].append(float(chamfer_l1(p["surface"][i], surfaces[i])))
                 if medoids is not None:  # one value per instance: computed once, then reused
                     key = (int(b.category_id[i]), int(b.instance_id[i]))
                     if key not in medoid_cache:
-                        medoid_cache[key] = chamfer_fast(medoids[key[0]], surfaces[i])
+                        medoid_cache[key] = float(chamfer_l1(medoids[key[0]], surfaces[i]))
                     acc["chamfer_l1_medoid"].append(medoid_cache[key])
             acc["empty"] += p["empty"]
         n_done += len(b)
@@ -247,31 +231,11 @@ def write_results(res: dict, path, title: str = "") -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     for p, text in ((path, json.dumps(_to_json(res), indent=1)), (path.with_suffix(".md"), format_tables(res, title))):
-        fd, tmp = tempfile.mkstemp(dir=p.parent, prefix=p.name + ".", suffix=".tmp")
-        with os.fdopen(fd, "w") as f:
+        with atomic_write(p, "w") as f:
             f.write(text)
-        os.replace(tmp, p)
 
 
 # --- the user's own meshes --------------------------------------------------------------------------------
-
-
-@contextlib.contextmanager
-def _fixed_diagonal(category: str, diag: float | None):
-    """Temporarily narrow a category's diagonal range to one value (make_sample draws the scale from it)."""
-    from . import categories
-
-    if diag is None:
-        yield
-        return
-    if not diag > 0:
-        raise ValueError(f"--size is a bounding-box diagonal in metres (> 0), got {diag}")
-    old = categories.CATEGORIES[category]
-    categories.CATEGORIES[category] = dataclasses.replace(old, diag_range=(float(diag), float(diag)))
-    try:
-        yield
-    finally:
-        categories.CATEGORIES[category] = old
 
 
 def mesh_batches(
@@ -288,21 +252,22 @@ def mesh_batches(
     from .text import category_text_embeddings
 
     get_category(category)
-    cfg, cid = DataConfig(), category_id(category)
+    if size is not None and not size > 0:
+        raise ValueError(f"--size is a bounding-box diagonal in metres (> 0), got {size}")
+    cfg, cid = DataConfig(diag=size), category_id(category)
     text = category_text_embeddings()[cid]
     items, surfaces = [], []
     for m_i, path in enumerate(paths):
         mesh = load_mesh(path, category, up=up, front=front)
         inst = {f"sup_{k}": v[None] for k, v in supervision_views(mesh, cfg).items()}
         surf = _sample_surface(mesh, 2048, np.random.default_rng([seed, m_i])).astype(np.float32)
-        with _fixed_diagonal(category, size):
-            for k in range(samples):
-                rec = make_sample(mesh, category, np.random.default_rng([seed, m_i, k]), cfg)
-                items.append(decode_sample(rec, text, cid, m_i, inst, 0))
-                surfaces.append(surf)
-                if len(items) == batch:
-                    yield collate(items), None, np.stack(surfaces)
-                    items, surfaces = [], []
+        for k in range(samples):
+            rec = make_sample(mesh, category, np.random.default_rng([seed, m_i, k]), cfg)
+            items.append(decode_sample(rec, text, cid, m_i, inst, 0))
+            surfaces.append(surf)
+            if len(items) == batch:
+                yield collate(items), None, np.stack(surfaces)
+                items, surfaces = [], []
     if items:
         yield collate(items), None, np.stack(surfaces)
 

@@ -283,13 +283,14 @@ def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = False) ->
     """The Gaussian geometry/opacity tensors to splat the *feature* channels with.
 
     Pass e.g. (means, quats, scales, opacities); returns them unchanged if grad_to_geometry, else detached.
-    The trainer renders the feature channels with these, and RGB/depth with the originals, so:
-    - grad_to_geometry=False (default): the feature loss trains only the feature channels, as in Feature 3DGS,
+    The project trains with `LossWeights.feature_grad_to_geometry=True` (the shipped checkpoint too): one
+    splat of [rgb, features] serves every loss, where detaching needs a second splat of the features. The two
+    behaviours:
+    - grad_to_geometry=False: the feature loss trains only the feature channels, as in Feature 3DGS,
       whose splatting kernel the paper adapts (its backward pass drops the feature gradient to alpha). The
       target features are a low-resolution PCA of a small frozen CNN: blurry and view-inconsistent at the
       silhouette, so letting them move opacity and geometry would trade shape for feature agreement.
-    - grad_to_geometry=True: gsplat's behaviour, every channel back-propagates into alpha and geometry (then
-      one splat of [rgb, features] serves both and no second pass is needed).
+    - grad_to_geometry=True: gsplat's behaviour, every channel back-propagates into alpha and geometry.
     """
     if grad_to_geometry:
         return tensors
@@ -315,7 +316,9 @@ class LossWeights:
     feature: float = 0.3  # lambda_f, on 1 - cosine of the features
     # --- options (not weights) ---
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
-    feature_grad_to_geometry: bool = False  # let the feature loss reach opacity/geometry (see features_geometry)
+    feature_grad_to_geometry: bool = (
+        True  # the feature loss reaches opacity/geometry (one splat; see features_geometry)
+    )
 
 
 LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature")

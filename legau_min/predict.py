@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import tempfile
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -25,6 +24,8 @@ from types import SimpleNamespace
 
 import numpy as np
 import torch
+
+from .files import atomic_write
 
 MIN_POINTS = 16  # fewest valid depth pixels in the mask that a prediction is attempted from
 
@@ -258,9 +259,8 @@ def save_figure(fig, path) -> None:
     """Save a figure atomically (temp file, os.replace)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(path.stem + ".tmp" + path.suffix)
-    fig.savefig(tmp, dpi=80)
-    os.replace(tmp, path)
+    with atomic_write(path) as f:
+        fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=80)
 
 
 # --- command line -----------------------------------------------------------------------------------------
@@ -320,10 +320,8 @@ def main(argv=None) -> int:
         "t": p.t.tolist(),
         "size": p.size.tolist(),
     }
-    fd, tmp = tempfile.mkstemp(dir=out, suffix=".tmp")
-    with os.fdopen(fd, "w") as f:
+    with atomic_write(out / "prediction.json", "w") as f:
         json.dump(rec, f, indent=1)
-    os.replace(tmp, out / "prediction.json")
     fig = prediction_figure(p, rgb, K, truth, title=f"{category}, pose from {p.pose_from}")
     save_figure(fig, out / "predict.png")
     print(f"wrote {out / 'prediction.json'} and {out / 'predict.png'}")

@@ -39,7 +39,6 @@ import math
 import os
 import signal
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
@@ -48,6 +47,7 @@ import numpy as np
 import torch
 
 from .data import SAMPLES_DIR, LegauDataset
+from .files import atomic_write
 from .losses import LossWeights, depth_loss, feature_loss, nocs_loss, rgb_losses, rotation_loss, total_loss
 from .model import LEGAU, Config
 
@@ -82,7 +82,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # stop (and save) once training time exceeds this, a guard for a budget (0 = off)
     cache: bool = True  # write the feature caches beside the dataset (never for the shipped data_samples)
     progress: bool = True  # tqdm progress bar
-    weights: LossWeights = field(default_factory=lambda: LossWeights(feature_grad_to_geometry=True))  # loss weights
+    weights: LossWeights = field(default_factory=LossWeights)  # loss weights (the paper's; features reach geometry)
     model: dict = field(default_factory=dict)  # overrides of the preset's Config fields, e.g. {"width": 96}
 
     def model_config(self, feature_dim: int | None = None) -> Config:
@@ -158,15 +158,8 @@ def save_checkpoint(path, model: LEGAU, step: int, tc: TrainConfig | None = None
         "torch": str(torch.__version__),
         **extra,
     }
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(blob, f)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.remove(tmp)
-        raise
+    with atomic_write(path) as f:
+        torch.save(blob, f)
 
 
 def read_checkpoint(path) -> dict:
@@ -245,9 +238,8 @@ def _encoder_key(encoder, pca) -> str:
 
 
 def _save_npy_atomic(path: Path, arr: np.ndarray) -> None:
-    tmp = path.with_name(path.name + ".tmp.npy")
-    np.save(tmp, arr)
-    os.replace(tmp, path)
+    with atomic_write(path) as f:
+        np.save(f, arr)
 
 
 class TrainData:
@@ -495,10 +487,9 @@ def plot_training_curves(log: list[dict], path) -> None:
     axes[1].set_title("held-out validation (head pose)", fontsize=9)
     fig.tight_layout()
     path = Path(path)
-    tmp = path.with_name(path.stem + ".tmp.png")
-    fig.savefig(tmp, dpi=80)
+    with atomic_write(path) as f:
+        fig.savefig(f, format="png", dpi=80)
     plt.close(fig)
-    os.replace(tmp, path)
 
 
 def validate(model: LEGAU, data: TrainData, n: int) -> dict:
@@ -572,9 +563,8 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
         opt.load_state_dict(blob["optimizer"])
         start, elapsed, best_score = blob["step"], blob.get("elapsed_s", 0.0), blob.get("best_score", -1.0)
         kept = [r for r in read_log(log_path) if r.get("step", 0) <= start]
-        tmp = log_path.with_name(log_path.name + ".tmp")
-        tmp.write_text("".join(json.dumps(r) + "\n" for r in kept))
-        os.replace(tmp, log_path)
+        with atomic_write(log_path, "w") as f:
+            f.write("".join(json.dumps(r) + "\n" for r in kept))
         log(f"resumed {last} at step {start}")
     elif log_path.exists():
         log_path.unlink()
@@ -644,10 +634,8 @@ def export_model(src, dst) -> None:
     blob["optimizer"] = None
     path = Path(dst)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
-    with os.fdopen(fd, "wb") as f:
+    with atomic_write(path) as f:
         torch.save(blob, f)
-    os.replace(tmp, path)
 
 
 def _add_train_args(ap, d: TrainConfig):

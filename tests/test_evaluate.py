@@ -12,7 +12,6 @@ import trimesh
 
 from legau_min.data import SAMPLES_DIR, LegauDataset
 from legau_min.evaluate import (
-    chamfer_fast,
     evaluate_indices,
     format_tables,
     medoid_surfaces,
@@ -119,15 +118,6 @@ def test_mesh_batches_render_the_users_mesh_at_the_given_size(tmp_path):
     assert np.allclose(b.size.numpy(), np.array([0.06, 0.1, 0.06]) * 0.15 / d, rtol=1e-3)
     assert np.allclose(b.scale.numpy(), 0.15)
     assert all(s == "y-cone" for s in b.sym)
-
-
-def test_chamfer_fast_equals_the_reference():
-    rng = np.random.default_rng(2)
-    for n, m in ((50, 70), (300, 1), (1, 5)):
-        a, b = rng.normal(size=(n, 3)), rng.normal(size=(m, 3)) + 0.3
-        assert chamfer_fast(a, b) == pytest.approx(float(chamfer_l1(a, b)), rel=1e-5)
-    with pytest.raises(ValueError, match="non-empty"):
-        chamfer_fast(np.zeros((0, 3)), np.zeros((4, 3)))
 
 
 def test_cli_on_samples_and_on_meshes(tmp_path, capsys):

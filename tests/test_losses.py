@@ -274,7 +274,7 @@ def test_features_geometry_detaches_by_default():
     m3, o3 = L.features_geometry(means, opac, grad_to_geometry=True)
     (m3.sum() + o3.sum()).backward()
     assert means.grad is not None and opac.grad is not None
-    assert L.LossWeights().feature_grad_to_geometry is False
+    assert L.LossWeights().feature_grad_to_geometry is True  # what training uses: one splat for all channels
 
 
 # --- the total -------------------------------------------------------------------------------------
