@@ -31,7 +31,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from .categories import CATEGORY_NAMES
-from .files import atomic_write
+from .files import atomic_write, read_tagged
 
 ENCODER_PATH = Path(__file__).resolve().parent.parent / "data_samples" / "image_encoder.pt"
 FILE_FORMAT = "legau_min.image_encoder"
@@ -312,22 +312,7 @@ def save_image_encoder(path, encoder: ConvEncoder, pca: FeaturePCA, meta: dict |
 
 def _read_file(path) -> dict:
     path = Path(path) if path is not None else ENCODER_PATH
-    if not path.exists():
-        raise FileNotFoundError(f"image encoder file not found: {path}; {REBUILD}")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # a truncated zip, a file of another kind, ...
-        raise RuntimeError(
-            f"cannot read the image encoder file {path} (truncated or not a torch file: {e}); {REBUILD}"
-        ) from e
-    if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT:
-        raise RuntimeError(f"{path} is not a legau_min image encoder file; {REBUILD}")
-    if blob.get("version") != FILE_VERSION:
-        raise RuntimeError(
-            f"{path} has image encoder file version {blob.get('version')}, this code reads version {FILE_VERSION} "
-            f"(stale file); {REBUILD}"
-        )
-    return blob
+    return read_tagged(path, FILE_FORMAT, FILE_VERSION, "image encoder file", REBUILD)
 
 
 def load_image_encoder(path=None, seed: int = 0) -> ConvEncoder:

@@ -30,3 +30,31 @@ def atomic_write(path, mode: str = "wb"):
         if os.path.exists(tmp):
             os.remove(tmp)
         raise
+
+
+def read_tagged(path, fmt: str, version: int, what: str, fix: str) -> dict:
+    """torch.load a legau_min file (weights only) and check its format tag and version.
+
+    Each way it can be wrong gets an error that names the file and says how to fix it (`fix`, e.g. the command
+    that rebuilds it): missing (FileNotFoundError), truncated or not a torch file, another kind of file, or a
+    stale version (RuntimeError). Returns the loaded dict.
+    """
+    import torch  # late: this module is also used where torch is not needed
+
+    path = Path(path)
+    if not path.exists():
+        raise FileNotFoundError(f"{what} not found: {path}; {fix}")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as e:  # a truncated zip, a file of another kind, ...
+        raise RuntimeError(
+            f"cannot read {what} {path}: truncated or not a torch file ({type(e).__name__}: {str(e)[:200]}); {fix}"
+        ) from e
+    if not isinstance(blob, dict) or blob.get("format") != fmt:
+        raise RuntimeError(f"{path} is not a legau_min {what} (no '{fmt}' tag); {fix}")
+    if blob.get("version") != version:
+        raise RuntimeError(
+            f"{path} is a {what} of file version {blob.get('version')}; this code reads version {version} "
+            f"(stale file); {fix}"
+        )
+    return blob

@@ -752,7 +752,7 @@ def load_mesh(path, category: str, up: str = "z", front: str = "y") -> trimesh.T
         raise FileNotFoundError(f"mesh file not found: {path!r}")
     try:
         loaded = trimesh.load(path, process=False)
-    except Exception as e:  # trimesh raises many kinds (ValueError, KeyError, NotImplementedError, ...)
+    except Exception as e:  # trimesh raises many exception types for unreadable files
         raise ValueError(
             f"could not read a mesh from {path!r} ({type(e).__name__}: {e}); trimesh reads obj, stl, ply, glb, off, ..."
         ) from e

@@ -47,7 +47,7 @@ import numpy as np
 import torch
 
 from .data import SAMPLES_DIR, LegauDataset
-from .files import atomic_write
+from .files import atomic_write, read_tagged
 from .losses import LossWeights, depth_loss, feature_loss, nocs_loss, rgb_losses, rotation_loss, total_loss
 from .model import LEGAU, Config
 
@@ -165,25 +165,11 @@ def save_checkpoint(path, model: LEGAU, step: int, tc: TrainConfig | None = None
 def read_checkpoint(path) -> dict:
     """The raw checkpoint dict, after checking that it is a complete legau_min checkpoint of this version."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(
-            f"checkpoint not found: {path}; train one with `python -m legau_min train --out runs/NAME` "
-            f"(the shipped one is {SHIPPED_CHECKPOINT})"
-        )
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as e:  # truncated zip, another kind of file, ...
-        raise RuntimeError(
-            f"cannot read checkpoint {path}: truncated or not a torch file ({type(e).__name__}: {str(e)[:200]}); "
-            "re-copy it or retrain"
-        ) from e
-    if not isinstance(blob, dict) or blob.get("format") != CKPT_FORMAT:
-        raise RuntimeError(f"{path} is not a legau_min checkpoint (no '{CKPT_FORMAT}' tag)")
-    if blob.get("version") != CKPT_VERSION:
-        raise RuntimeError(
-            f"{path} is a checkpoint of file version {blob.get('version')}; this code reads version "
-            f"{CKPT_VERSION}; retrain it with this code"
-        )
+    fix = (
+        f"train one with `python -m legau_min train --out runs/NAME` (the shipped one is {SHIPPED_CHECKPOINT}); "
+        "a truncated copy: copy it again"
+    )
+    blob = read_tagged(path, CKPT_FORMAT, CKPT_VERSION, "checkpoint", fix)
     for key in ("model_config", "state_dict", "step"):
         if key not in blob:
             raise RuntimeError(f"{path} lacks '{key}': an incomplete checkpoint")
