@@ -4,9 +4,12 @@ One *sample* is one observed crop of one *instance* (a procedural shape, `shapes
 
 1. Pose. The instance gets a metric scale (its bounding-box diagonal, uniform in the category's range) and a
    pose in front of a 640 x 480 camera (f = 600 px). Default, tabletop-like: any rotation about the object's up
-   axis, then the camera looks down at it from an elevation uniform in [5, 60] deg, with a roll of at most
+   axis, then a tilt toward the camera by an elevation uniform in [5, 60] deg, with a roll of at most
    +-10 deg (`full_so3=True`: uniform rotations instead). Distance uniform in [0.45, 1.0] m, image position
-   uniform in the central 60 % of the frame.
+   uniform in the central 60 % of the frame. The elevation is measured from the optical axis, not from the
+   line of sight: an object high in the frame (up to 13.5 deg above the axis) at a low elevation is seen
+   slightly from below, about 2.5 % of default samples (a known quirk of the shipped data, kept so that the
+   shipped samples and checkpoint stay reproducible).
 2. Crop. A square around the projected bounding box (side x 1.15-1.35, centre jittered by 5 %) is rendered
    *directly* at 64 x 64 through the crop's intrinsics (`geometry.crop_intrinsics`), so there is no resampling.
 3. Occlusion (on by default in 30 % of samples): a half-plane occluder in front of the object (2-10 cm nearer
@@ -122,6 +125,8 @@ class DataConfig:
             raise ValueError(f"depth_noise is a standard deviation in metres (>= 0), got {self.depth_noise}")
         if self.diag is not None and not (np.isfinite(self.diag) and self.diag > 0):
             raise ValueError(f"diag is a bounding-box diagonal in metres (> 0), got {self.diag}")
+        if self.crop > 255:
+            raise ValueError(f"crop must be <= 255 (point pixels are stored as uint16 flat indices), got {self.crop}")
         if self.crop < 8 or self.n_points < 1 or self.sup_views < 1 or self.sup_res < 4:
             raise ValueError("crop >= 8, n_points >= 1, sup_views >= 1 and sup_res >= 4 are required")
 
@@ -521,7 +526,10 @@ class LegauDataset(torch.utils.data.Dataset):
 
 def generate_batch(categories=None, n: int = 4, seed: int = 0, cfg: DataConfig | None = None,
                    held_out: bool = False) -> Batch:  # fmt: skip
-    """A Batch drawn in memory (no disk): sample k uses category k mod len(categories), instance k // len."""
+    """A Batch drawn in memory (no disk): sample k uses category k mod len(categories), shape seed k // len.
+
+    `instance_id` numbers the distinct (category, seed) instances in order of first use, as a split does.
+    """
     from .text import category_text_embeddings
 
     cfg = cfg or DataConfig()
@@ -536,7 +544,8 @@ def generate_batch(categories=None, n: int = 4, seed: int = 0, cfg: DataConfig |
         mesh, inst = cache[(cat, s)]
         rec = make_sample(mesh, cat, np.random.default_rng([seed, 2, category_id(cat), s, k]), cfg)
         one = {key: np.asarray(v)[None] for key, v in inst.items()}
-        items.append(decode_sample(rec, text[category_id(cat)], category_id(cat), k // len(categories), one, 0))
+        instance = list(cache).index((cat, s))  # unique per (category, seed), like a split's instance index
+        items.append(decode_sample(rec, text[category_id(cat)], category_id(cat), instance, one, 0))
     return collate(items)
 
 

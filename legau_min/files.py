@@ -1,7 +1,8 @@
 """Atomic file writes: a reader (or a crash) never sees half a file.
 
-Every file the project writes (checkpoints, the encoder, datasets' side files, figures, JSON, .ply) goes through
-`atomic_write`: the data goes to a temporary file in the same folder, which is renamed over the target only once
+Single files the project writes (checkpoints, the encoder, feature caches, logs, figures, JSON, .ply) go through
+`atomic_write` (a dataset is made atomic as a whole instead: `data.make_dataset` writes a temporary folder and
+renames it once complete): the data goes to a temporary file in the same folder, which is renamed over the target only once
 it is complete (`os.replace` is atomic within a file system); on any error the temporary file is removed.
 """
 

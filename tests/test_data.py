@@ -179,3 +179,11 @@ def test_user_mesh_without_handle_label(tmp_path):
     mesh = load_mesh(path, "mug", up="y", front="x")
     rec = data.make_sample(mesh, "mug", np.random.default_rng(0), data.DataConfig())
     assert rec["handle_visible"] and rec["mask"].sum() >= data.DataConfig().min_visible
+
+
+def test_generated_instance_ids_are_unique_per_instance_and_crop_is_bounded():
+    b = data.generate_batch(["can", "mug"], n=6, seed=0)  # can 0, mug 0, can 1, mug 1, can 2, mug 2
+    assert b.instance_id.tolist() == [0, 1, 2, 3, 4, 5]
+    assert [CATEGORY_NAMES[c] for c in b.category_id] == ["can", "mug"] * 3
+    with pytest.raises(ValueError, match="crop must be <= 255"):
+        data.DataConfig(crop=256)  # flat pixel indices are uint16
