@@ -27,6 +27,11 @@ On disk (`make_dataset`, `python -m legau_min make-data`), a split is a folder o
 memory-mapped when read, in compact dtypes (uint8 colour, uint16 depth in 0.1 mm, uint16 NOCS in 1/65535, the
 point pixels as uint16 indices): about 50 KB per sample, so a 30k-sample set is 1.5 GB on disk and only the
 pages a batch touches are read.
+
+Splits and their shape seeds (`SPLITS`): train/ uses shape seeds 0 + i, val/ (held out, for validation and model
+selection) 1,000,000 + i, and the optional test/ (held out, scored once at the end, never tuned on)
+2,000,000 + i, so no shape of one split occurs in another. Each split also draws its samples from its own stream
+(the split code in the sample seed), so adding a test split leaves the train/ and val/ bytes unchanged.
 """
 
 from __future__ import annotations
@@ -343,9 +348,31 @@ FORMAT_VERSION = 1
 N_SURFACE = 2048  # true-surface points stored per instance (for Chamfer-L1 in evaluation)
 
 
-def instance_seed(index: int, held_out: bool) -> int:
-    """Shape seed of the index-th instance of a category: [0, 1e6) for training, 1e6 + index held out."""
-    return index + (HELD_OUT_SEED_OFFSET if held_out else 0)
+TEST_SEED_OFFSET = 2_000_000  # shape seeds of the test split (val's are HELD_OUT_SEED_OFFSET + i, train's i)
+SPLITS = {  # split folder: (shape seed offset, split code in each sample's seed)
+    "train": (0, 0),
+    "val": (HELD_OUT_SEED_OFFSET, 1),
+    "test": (TEST_SEED_OFFSET, 3),  # code 2 is generate_batch's in-memory stream: keep the streams distinct
+}
+MAX_INSTANCES = HELD_OUT_SEED_OFFSET  # instances per category and split, so the splits' seed ranges never meet
+
+
+def instance_seed(index: int, held_out: bool | str) -> int:
+    """Shape seed of the index-th instance of a category in a split: index + the split's offset (`SPLITS`).
+
+    held_out: a split name ("train", "val", "test"), or a bool (False = "train", True = "val") as before.
+    """
+    split = held_out if isinstance(held_out, str) else ("val" if held_out else "train")
+    if split not in SPLITS:
+        raise ValueError(f"unknown split {split!r}; the splits are {', '.join(SPLITS)}")
+    return index + SPLITS[split][0]
+
+
+def instance_surface(mesh, category: str, seed: int) -> np.ndarray:
+    """(N_SURFACE, 3) float32 true-surface points of instance (category, seed), seeded by the pair alone (so any
+    dataset, and evaluate's canonical medoids, get the same points for the same shape)."""
+    rng = np.random.default_rng([7, category_id(category), seed])
+    return _sample_surface(mesh, N_SURFACE, rng).astype(np.float32)
 
 
 def make_instance(category: str, seed: int, cfg: DataConfig) -> tuple:
@@ -354,13 +381,12 @@ def make_instance(category: str, seed: int, cfg: DataConfig) -> tuple:
 
     mesh = make_object(category, seed)
     sup = supervision_views(mesh, cfg)
-    rng = np.random.default_rng([7, category_id(category), seed])
-    surface = _sample_surface(mesh, N_SURFACE, rng)
+    surface = instance_surface(mesh, category, seed)
     return mesh, {
         "category_id": category_id(category),
         "seed": seed,
         "extents": mesh.extents.astype(np.float32),
-        "surface": surface.astype(np.float32),
+        "surface": surface,
         **{f"sup_{k}": v for k, v in sup.items()},
     }
 
@@ -376,8 +402,8 @@ def _sample_surface(mesh, n: int, rng) -> np.ndarray:
     return tri[f, 0] + a[:, None] * (tri[f, 1] - tri[f, 0]) + b[:, None] * (tri[f, 2] - tri[f, 0])
 
 
-def _write_split(out: Path, categories, n_instances, held_out, samples_per_instance, cfg, seed, progress):
-    """Generate one split into folder `out` (which must not exist); returns the number of samples."""
+def _write_split(out: Path, categories, n_instances, split, samples_per_instance, cfg, seed, progress):
+    """Generate split `split` (a SPLITS name) into folder `out` (which must not exist); returns the sample count."""
     from tqdm.auto import tqdm
 
     out.mkdir(parents=True)
@@ -388,12 +414,12 @@ def _write_split(out: Path, categories, n_instances, held_out, samples_per_insta
         for k, (shape, dt) in SAMPLE_FIELDS.items()
     }
     insts = []
-    split_code = 1 if held_out else 0
+    split_code = SPLITS[split][1]
     bar = tqdm(total=n_total, desc=out.name, unit="sample", disable=not progress)
     i = 0
     for cat in categories:
         for j in range(n_instances):
-            s = instance_seed(j, held_out)
+            s = instance_seed(j, split)
             mesh, inst = make_instance(cat, s, cfg)
             for k in range(samples_per_instance):
                 rng = np.random.default_rng([seed, split_code, category_id(cat), s, k])
@@ -411,7 +437,7 @@ def _write_split(out: Path, categories, n_instances, held_out, samples_per_insta
     meta = {
         "format_version": FORMAT_VERSION,
         "split": out.name,
-        "held_out": held_out,
+        "held_out": split != "train",
         "categories": list(categories),
         "instances_per_category": n_instances,
         "samples_per_instance": samples_per_instance,
@@ -433,20 +459,34 @@ def make_dataset(
     cfg: DataConfig | None = None,
     seed: int = 0,
     progress: bool = True,
+    test_instances_per_category: int = 0,
+    test_samples_per_instance: int | None = None,
 ) -> dict:
-    """Write a dataset to `out`/train and `out`/val (held-out instance seeds), atomically, and return a summary.
+    """Write a dataset to `out`/train, `out`/val (held-out shape seeds) and, with test_instances_per_category > 0,
+    `out`/test (a second held-out set of shape seeds, for a final score nobody tunes on), atomically; returns a
+    summary {"out", "train", "val", "test" (sample counts), "seconds", "samples_per_s"}.
 
-    Everything is seeded: the same arguments give the same bytes. The folder appears only once complete (it is
-    written under a temporary name, then renamed).
+    Everything is seeded: the same arguments give the same bytes, and train/ and val/ do not depend on the test
+    arguments. val_/test_samples_per_instance default to samples_per_instance. The folder appears only once
+    complete (it is written under a temporary name, then renamed).
     """
     cfg = cfg or DataConfig()
     categories = list(categories or CATEGORY_NAMES)
     for c in categories:
         get_category(c)
-    if instances_per_category < 1 or samples_per_instance < 1:
-        raise ValueError("instances_per_category and samples_per_instance must be >= 1")
     n_val = max(1, instances_per_category // 4) if val_instances_per_category is None else val_instances_per_category
     s_val = samples_per_instance if val_samples_per_instance is None else val_samples_per_instance
+    s_test = samples_per_instance if test_samples_per_instance is None else test_samples_per_instance
+    counts = [  # (keyword, value, least allowed): the error names both the keyword and its CLI option
+        ("instances_per_category", instances_per_category, 1), ("samples_per_instance", samples_per_instance, 1),
+        ("val_instances_per_category", n_val, 0), ("val_samples_per_instance", s_val, 1),
+        ("test_instances_per_category", test_instances_per_category, 0), ("test_samples_per_instance", s_test, 1),
+    ]  # fmt: skip
+    for name, v, least in counts:
+        if not isinstance(v, (int, np.integer)) or v < least:
+            raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= {least}, got {v!r}")
+        if "instances" in name and v >= MAX_INSTANCES:  # the next split's shape seeds start there
+            raise ValueError(f"{name} (--{name.replace('_', '-')}) must be < {MAX_INSTANCES}, got {v}")
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} exists and is not empty; choose a new --out or delete it first")
@@ -456,11 +496,14 @@ def make_dataset(
     tmp.mkdir(parents=True)
     t0 = time.perf_counter()
     try:
-        n_train = _write_split(tmp / "train", categories, instances_per_category, False, samples_per_instance,
+        n_train = _write_split(tmp / "train", categories, instances_per_category, "train", samples_per_instance,
                                cfg, seed, progress)  # fmt: skip
-        n_v = 0
+        n_v = n_t = 0
         if n_val > 0:
-            n_v = _write_split(tmp / "val", categories, n_val, True, s_val, cfg, seed, progress)
+            n_v = _write_split(tmp / "val", categories, n_val, "val", s_val, cfg, seed, progress)
+        if test_instances_per_category > 0:
+            n_t = _write_split(tmp / "test", categories, test_instances_per_category, "test", s_test, cfg, seed,
+                               progress)  # fmt: skip
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
@@ -472,8 +515,9 @@ def make_dataset(
         "out": str(out),
         "train": n_train,
         "val": n_v,
+        "test": n_t,
         "seconds": secs,
-        "samples_per_s": (n_train + n_v) / secs,
+        "samples_per_s": (n_train + n_v + n_t) / secs,
     }
 
 
@@ -484,9 +528,16 @@ class LegauDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, root, split: str = "train"):
-        self.root = Path(root) / split if (Path(root) / split).is_dir() else Path(root)
+        root = Path(root)
+        # `root` is a dataset (with split folders) or one split's folder itself.
+        self.root = root / split if (root / split / "meta.json").exists() else root
         meta_path = self.root / "meta.json"
         if not meta_path.exists():
+            present = dataset_splits(root)
+            if present:
+                hint = " (make-data --test-instances-per-category N writes one)" if split == "test" else ""
+                raise FileNotFoundError(f"no split {split!r} in {root}; the splits present are "
+                                        f"{', '.join(present)}{hint}")  # fmt: skip
             raise FileNotFoundError(
                 f"no dataset split at {self.root} (missing meta.json); make one with "
                 "`python -m legau_min make-data --out DIR`"
@@ -522,6 +573,12 @@ class LegauDataset(torch.utils.data.Dataset):
 
     def batch(self, indices) -> Batch:
         return collate([self[int(i)] for i in indices])
+
+
+def dataset_splits(root) -> list[str]:
+    """Names of the split folders (those with a meta.json) in dataset folder `root`, sorted; [] if none."""
+    root = Path(root)
+    return sorted(p.name for p in root.iterdir() if (p / "meta.json").exists()) if root.is_dir() else []
 
 
 def generate_batch(categories=None, n: int = 4, seed: int = 0, cfg: DataConfig | None = None,
@@ -579,7 +636,8 @@ def _cfg_from_args(a) -> DataConfig:
 
 
 def make_data_main(argv=None) -> int:
-    """`python -m legau_min make-data`: write a synthetic dataset (train + held-out val) with a progress bar."""
+    """`python -m legau_min make-data`: write a synthetic dataset (train + held-out val, optionally a held-out
+    test split) with a progress bar."""
     ap = argparse.ArgumentParser(prog="python -m legau_min make-data", description=make_data_main.__doc__)
     ap.add_argument("--out", required=True, help="output folder (must not exist or be empty)")
     ap.add_argument("--categories", nargs="+", default=CATEGORY_NAMES, help="default: all six")
@@ -592,15 +650,26 @@ def make_data_main(argv=None) -> int:
         help="held-out instances per category (default: a quarter of the training count, at least 1)",
     )
     ap.add_argument("--val-samples-per-instance", type=int, default=None, help="default: as for training")
+    ap.add_argument(
+        "--test-instances-per-category",
+        type=int,
+        default=0,
+        help="instances per category of a held-out test split (shape seeds 2,000,000 + i; default 0: none)",
+    )
+    ap.add_argument("--test-samples-per-instance", type=int, default=None, help="default: as for training")
     ap.add_argument("--seed", type=int, default=0, help="seed of poses, crops, occluders and noise")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_sample_args(ap)
     a = ap.parse_args(argv)
-    s = make_dataset(a.out, a.categories, a.instances_per_category, a.samples_per_instance,
-                     a.val_instances_per_category, a.val_samples_per_instance, _cfg_from_args(a), a.seed,
-                     progress=not a.no_progress)  # fmt: skip
-    print(f"wrote {s['out']}: {s['train']} training + {s['val']} held-out samples in {s['seconds']:.1f} s "
-          f"({s['samples_per_s']:.0f} samples/s)")  # fmt: skip
+    try:
+        s = make_dataset(a.out, a.categories, a.instances_per_category, a.samples_per_instance,
+                         a.val_instances_per_category, a.val_samples_per_instance, _cfg_from_args(a), a.seed,
+                         progress=not a.no_progress, test_instances_per_category=a.test_instances_per_category,
+                         test_samples_per_instance=a.test_samples_per_instance)  # fmt: skip
+    except (ValueError, FileExistsError) as e:  # a bad option: say which, without a traceback
+        ap.error(str(e))
+    print(f"wrote {s['out']}: {s['train']} training + {s['val']} held-out + {s['test']} test samples in "
+          f"{s['seconds']:.1f} s ({s['samples_per_s']:.0f} samples/s)")  # fmt: skip
     return 0
 
 

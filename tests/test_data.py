@@ -187,3 +187,52 @@ def test_generated_instance_ids_are_unique_per_instance_and_crop_is_bounded():
     assert [CATEGORY_NAMES[c] for c in b.category_id] == ["can", "mug"] * 3
     with pytest.raises(ValueError, match="crop must be <= 255"):
         data.DataConfig(crop=256)  # flat pixel indices are uint16
+
+
+def test_test_split_held_out_seeds_and_train_val_unchanged(tmp_path):
+    """--test-instances-per-category writes test/ with shape seeds 2,000,000 + i, drawn from its own sample stream
+    (split code 3); train/ and val/ are the same bytes with or without it."""
+    kw = dict(categories=["can", "mug"], instances_per_category=2, samples_per_instance=2, seed=3, progress=False)
+    s0 = data.make_dataset(tmp_path / "plain", **kw)
+    s1 = data.make_dataset(tmp_path / "with", test_instances_per_category=3, test_samples_per_instance=2, **kw)
+    assert s0["test"] == 0 and not (tmp_path / "plain" / "test").exists()
+    assert (s1["train"], s1["val"], s1["test"]) == (8, 4, 12)
+    for split in ("train", "val"):
+        assert _digest(tmp_path / "plain" / split) == _digest(tmp_path / "with" / split), split
+    splits = {n: data.LegauDataset(tmp_path / "with", n) for n in ("train", "val", "test")}
+    test = splits["test"]
+    assert len(test) == 12 and test.meta["split"] == "test" and test.meta["held_out"]
+    assert test.meta["format_version"] == 1
+    assert test.instances["seed"].tolist() == [2_000_000, 2_000_001, 2_000_002] * 2
+    seeds = {n: {(int(c), int(s)) for c, s in zip(d.instances["category_id"], d.instances["seed"])}
+             for n, d in splits.items()}  # fmt: skip
+    assert not (seeds["train"] & seeds["val"] or seeds["train"] & seeds["test"] or seeds["val"] & seeds["test"])
+    # sample 3 of test/ (can instance 1, seed 2,000,001, its sample 1) recomputed from scratch with split code 3
+    cid = CATEGORY_NAMES.index("can")
+    mesh, inst = data.make_instance("can", 2_000_001, data.DataConfig())
+    rec = data.make_sample(mesh, "can", np.random.default_rng([3, 3, cid, 2_000_001, 1]), data.DataConfig())
+    got = test.record(3)
+    for k in ("rgb", "depth", "nocs", "pix", "R", "t"):
+        assert np.array_equal(got[k], rec[k]), k
+    assert np.array_equal(test.instances["surface"][1], inst["surface"])
+    b = test.batch([0, 11])
+    assert [CATEGORY_NAMES[c] for c in b.category_id] == ["can", "mug"]
+
+
+def test_split_counts_and_names_are_checked(tmp_path, capsys):
+    with pytest.raises(ValueError, match="test_instances_per_category .--test-instances-per-category. must be"):
+        data.make_dataset(tmp_path / "a", ["can"], 1, 1, test_instances_per_category=-1, progress=False)
+    with pytest.raises(ValueError, match="--val-instances-per-category"):
+        data.make_dataset(tmp_path / "a", ["can"], 1, 1, val_instances_per_category=-2, progress=False)
+    with pytest.raises(ValueError, match="--test-samples-per-instance"):
+        data.make_dataset(tmp_path / "a", ["can"], 1, 1, test_instances_per_category=1, test_samples_per_instance=0,
+                          progress=False)  # fmt: skip
+    assert not (tmp_path / "a").exists()
+    with pytest.raises(SystemExit):
+        data.make_data_main(["--out", str(tmp_path / "a"), "--test-instances-per-category", "-1"])
+    assert "--test-instances-per-category) must be an integer >= 0, got -1" in capsys.readouterr().err
+    data.make_dataset(tmp_path / "b", ["can"], 1, 1, progress=False)
+    with pytest.raises(FileNotFoundError, match=r"no split 'test' in .*the splits present are train, val"):
+        data.LegauDataset(tmp_path / "b", "test")
+    assert len(data.LegauDataset(tmp_path / "b" / "val")) == 1  # a split's own folder still works
+    assert data.instance_seed(4, "test") == 2_000_004 and data.instance_seed(4, True) == HELD_OUT_SEED_OFFSET + 4
