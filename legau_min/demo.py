@@ -4,7 +4,9 @@ With the shipped checkpoint (data_samples/legau_small.pt) the demo loads it and 
 instance the network never saw), predicts, prints the pose, the size and their errors against the ground
 truth (for the regressed pose and for the NOCS + Umeyama baseline), and writes a figure to --out: the input
 crop, the predicted and true NOCS at the points, both boxes and axes on the image, and the predicted Gaussians
-rendered from two canonical views beside the true renders.
+rendered in colour from two of the instance's supervision views, each beside the true render of that view, with
+the view's silhouette IoU and masked PSNR (and the flat-colour oracle's PSNR, the floor to beat) in the titles
+(evaluate.py defines the three; `eval` reports their means over all views and samples).
 
 Without a checkpoint (a fresh clone before `train`, or --checkpoint pointing nowhere) it says so and falls
 back to the data pipeline: the observed crop, its depth and visible mask, the ground-truth NOCS map, the
@@ -35,6 +37,12 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--out", default="legau_demo", help="output folder for the figure (default: ./legau_demo)")
     a = ap.parse_args(argv)
+    from .data import SAMPLES_DIR, LegauDataset
+
+    try:  # a wrong --data or --split: say which splits there are, without a traceback
+        LegauDataset(a.data or SAMPLES_DIR, a.split)
+    except FileNotFoundError as e:
+        ap.error(str(e))
     if not Path(a.checkpoint).exists():
         print(f"no checkpoint at {a.checkpoint}: showing the data pipeline only "
               "(train one with `python -m legau_min train`, see the README)")  # fmt: skip
@@ -49,6 +57,48 @@ def _first_mug(ds) -> int:
     mugs = np.flatnonzero(cats == CATEGORY_NAMES.index("mug"))
     seen = mugs[ds.arrays["handle_visible"][:][mugs]]  # prefer a mug whose handle shows: its pose is defined
     return int(seen[0]) if len(seen) else int(mugs[0]) if len(mugs) else 0
+
+
+DEMO_VIEWS = (0, 1)  # the supervision views drawn (of the instance's 8; view 0 looks from above, 1 from the side)
+
+
+def field_view_scores(pred, views, true_rgb, true_mask) -> dict:
+    """Render `pred`'s Gaussians from the given views and score them like `eval` does, per view.
+
+    views: (viewmats (V, 4, 4), Ks (V, 3, 3), res); true_rgb (V, 3, h, w) in [0, 1]; true_mask (V, 1, h, w)
+    bool. Returns {"silhouette_iou", "psnr_masked", "psnr_flat_oracle"}: (V,) numpy each.
+    """
+    import torch
+
+    from .evaluate import flat_colour_views, masked_psnr, silhouette_iou
+    from .splat import rasterize
+
+    vm, Ks, res = views
+    g = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in pred.gaussians.items() if v is not None}
+    V = len(vm)
+    rep = lambda x: x[None].expand(V, *x.shape)  # noqa: E731
+    with torch.no_grad():
+        r = rasterize(rep(g["means"]), rep(g["quats"]), rep(g["scales"]), rep(g["opacities"]), rep(g["colors"]),
+                      vm, Ks, res, res)  # fmt: skip
+    rgb = r.color.clamp(0, 1).permute(0, 3, 1, 2)
+    return {
+        "silhouette_iou": silhouette_iou(r.alpha, true_mask[:, 0]).numpy(),
+        "psnr_masked": masked_psnr(rgb, true_rgb, true_mask).numpy(),
+        "psnr_flat_oracle": masked_psnr(flat_colour_views(true_rgb, true_mask), true_rgb, true_mask).numpy(),
+    }
+
+
+def _title_field_panels(fig, scores) -> None:
+    """Put each view's scores in the titles of the panel pair that predict.prediction_figure drew for it."""
+    for ax in fig.axes:
+        t = ax.get_title()
+        for v in range(len(scores["psnr_masked"])):
+            if t == f"Gaussians, view {v}":
+                ax.set_title(f"Gaussians, view {v}\nIoU {scores['silhouette_iou'][v]:.2f}, "
+                             f"PSNR {scores['psnr_masked'][v]:.1f} dB", fontsize=8)  # fmt: skip
+            elif t == f"true view {v}":
+                ax.set_title(f"true view {v}\nflat colour {scores['psnr_flat_oracle'][v]:.1f} dB", fontsize=8)
+    fig.tight_layout()  # two-line titles: make room under the figure's title again
 
 
 def model_demo(a) -> int:
@@ -91,11 +141,20 @@ def model_demo(a) -> int:
     p = preds["head"]
     cols, rows = np.floor(p.uv).astype(int).T
     true_nocs = rec["nocs"][rows, cols].astype(np.float64) * NOCS_UNIT
-    sup = ds.instances
-    views = (torch.as_tensor(sup["sup_viewmat"][inst][:2]), torch.as_tensor(sup["sup_K"][inst][:2]),
-             sup["sup_rgb"][inst][:2], sup["sup_rgb"].shape[2])  # fmt: skip
+    sup, vs = ds.instances, list(DEMO_VIEWS)
+    views = (torch.as_tensor(sup["sup_viewmat"][inst][vs]), torch.as_tensor(sup["sup_K"][inst][vs]),
+             sup["sup_rgb"][inst][vs], sup["sup_rgb"].shape[2])  # fmt: skip
     fig = prediction_figure(p, rec["rgb"], rec["K"], truth={"R": R, "t": t, "size": size, "nocs": true_nocs},
                             views=views, title=f"legau_min: a held-out {name}, regressed pose")  # fmt: skip
+    if p.gaussians is not None:
+        true_rgb = torch.as_tensor(sup["sup_rgb"][inst][vs]).permute(0, 3, 1, 2).float() / 255
+        true_mask = torch.as_tensor(sup["sup_mask"][inst][vs])[:, None]
+        scores = field_view_scores(p, (views[0], views[1], views[3]), true_rgb, true_mask)
+        _title_field_panels(fig, scores)
+        for v, view in enumerate(vs):
+            iou, psnr, flat = (scores[k][v] for k in ("silhouette_iou", "psnr_masked", "psnr_flat_oracle"))
+            print(f"  field, supervision view {view}: silhouette IoU {iou:.3f}, masked PSNR {psnr:.2f} dB "
+                  f"(flat-colour oracle {flat:.2f} dB)")  # fmt: skip
     out = Path(a.out)
     save_figure(fig, out / "demo.png")
     print(f"wrote {out / 'demo.png'}")

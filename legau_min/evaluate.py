@@ -1,7 +1,9 @@
 """`python -m legau_min eval`: score a checkpoint the way Omni6DPose (cutoop) and NOCS do, on held-out instances.
 
-Reading order: inference over a dataset (`predict_batch`), per-sample errors (`evaluate_indices`), the shape
-reference (`medoid_surfaces`), the tables (`format_tables`), the user's own meshes (`mesh_batch`), the CLI.
+Reading order: the field's per-view metrics (`silhouette_iou`, `masked_psnr`, `field_view_metrics`), inference over a
+dataset (`predict_batch`), the shape reference (`medoid_surfaces`, `canonical_medoid_surfaces`), per-sample errors
+and their summary (`evaluate_indices`, `summarise`), the tables (`format_tables`), the user's own meshes
+(`mesh_batches`), the CLI.
 
 What is measured (metrics.py holds the definitions; GUIDE section 4):
 - Pose: exact oriented-box IoU after symmetric snapping, symmetry-aware rotation error, translation error;
@@ -14,14 +16,21 @@ What is measured (metrics.py holds the definitions; GUIDE section 4):
   >= 0.5 and the 2048 stored true-surface points of the instance. When no Gaussian reaches 0.5 the 64 most
   opaque are used and the sample is counted in `empty_fields`. No alignment about y is searched for y-cone
   objects: the field lives in the canonical frame the network was trained in. The reference to beat is the
-  category's medoid training shape (the training instance with the least mean Chamfer to the others),
-  scored against the same held-out surfaces.
+  category's medoid training shape (among the training shape seeds 0-15, the one with the least mean Chamfer to
+  the others; the same whatever dataset is evaluated), scored against the same held-out surfaces.
+- Field (models with a Gaussian field): the canonical Gaussians rendered from each sample's V supervision views
+  (black background, as the supervision renders) and compared with the true renders: `silhouette_iou`, the IoU
+  of (rendered alpha > 0.5) with the true mask; `psnr_masked`, the RGB PSNR (dB, data range 1) over the true
+  mask's pixels; `psnr_flat_oracle`, the same PSNR for the view painted in the object's true mean colour in that
+  view, the floor a field must beat (GUIDE section 9). Each is a mean over views, then over samples.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import time
+from functools import lru_cache
 from pathlib import Path
 
 import numpy as np
@@ -36,15 +45,94 @@ TABLE_KEYS = ["AUC@IoU25", "AUC@IoU50", "AUC@IoU75", "VUS@5deg2cm", "VUS@5deg5cm
 ACC_KEYS = ["IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5cm"]
 OPACITY_MIN = 0.5  # Gaussians at or above this opacity count as the predicted surface
 MIN_GAUSSIANS = 64  # fallback when no Gaussian reaches OPACITY_MIN
+ALPHA_MIN = 0.5  # a rendered pixel with alpha above this is inside the predicted silhouette
+FIELD_KEYS = ["silhouette_iou", "psnr_masked", "psnr_flat_oracle"]
+"""Per-sample field metrics (means over the supervision views), in per_sample, per_category and overall."""
+SHAPE_KEYS = ["chamfer_l1", "chamfer_l1_medoid"]
+MEDOID_SEEDS = 16  # the canonical medoid is chosen among the training shape seeds 0 .. MEDOID_SEEDS - 1
+
+
+# --- the field's per-view metrics -------------------------------------------------------------------------
+
+
+def silhouette_iou(alpha: torch.Tensor, mask: torch.Tensor, threshold: float = ALPHA_MIN) -> torch.Tensor:
+    """IoU of the rendered silhouette (alpha > threshold) with the true mask, per view.
+
+    alpha: (..., h, w) rendered opacity in [0, 1]; mask: (..., h, w) bool. Returns (...) float64; a view where
+    both are empty scores 1.0 (nothing to see, nothing drawn).
+    """
+    pred, mask = alpha > threshold, mask.bool()
+    inter = (pred & mask).sum((-2, -1)).double()
+    union = (pred | mask).sum((-2, -1)).double()
+    return torch.where(union > 0, inter / union.clamp(min=1), torch.ones_like(union))
+
+
+def masked_psnr(rgb: torch.Tensor, true_rgb: torch.Tensor, mask: torch.Tensor, min_mse: float = 1e-10) -> torch.Tensor:
+    """RGB PSNR in dB (data range 1: 10 log10(1 / MSE)) over the true mask's pixels x 3 channels, per view.
+
+    rgb, true_rgb: (..., 3, h, w) in [0, 1]; mask: (..., 1, h, w) bool. Returns (...) float64, NaN where the
+    mask is empty (no pixel to score; callers skip such views). MSE is clamped at min_mse so that a perfect
+    render gives a finite 100 dB rather than inf.
+    """
+    m = mask.double().expand_as(rgb)
+    se = ((rgb.double() - true_rgb.double()) ** 2 * m).sum((-3, -2, -1))
+    n = m.sum((-3, -2, -1))
+    psnr = 10 * torch.log10(1 / (se / n.clamp(min=1)).clamp(min=min_mse))
+    return torch.where(n > 0, psnr, torch.full_like(psnr, float("nan")))
+
+
+def flat_colour_views(true_rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """(..., 3, h, w): each view painted in the true object's mean colour (per channel, over the mask's pixels
+    of that view). The flat-colour oracle: `masked_psnr` of it is what a field with one right colour scores."""
+    m = mask.to(true_rgb.dtype)
+    mean = (true_rgb * m).sum((-2, -1), keepdim=True) / m.sum((-2, -1), keepdim=True).clamp(min=1)
+    return mean.expand_as(true_rgb)
+
+
+def _nanmean(x: torch.Tensor, dim: int) -> torch.Tensor:
+    """Mean over `dim` ignoring NaN (NaN where every entry is NaN), without numpy's warning."""
+    ok = ~torch.isnan(x)
+    return torch.where(ok, x, 0).sum(dim) / ok.sum(dim)
+
+
+@torch.no_grad()
+def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
+    """Render each sample's canonical Gaussians from its V supervision views and score them against the truth.
+
+    out: the model's output (means (B, K, 3), quats (B, K, 4), scales (B, K, 3), opacities (B, K), colors
+    (B, K, 3)); b: the Batch (sup_rgb (B, V, 3, h, w), sup_mask (B, V, 1, h, w), sup_viewmat (B, V, 4, 4), sup_K
+    (B, V, 3, 3)). Renders about `chunk_images` views per rasterizer call, so memory stays small. Returns
+    {FIELD_KEYS: (B,) float64}: each the mean over views (psnr over the views with a non-empty mask).
+    """
+    from .splat import rasterize
+
+    B, V, _, h, w = b.sup_rgb.shape
+    per_view = {k: [] for k in FIELD_KEYS}
+    step = max(1, chunk_images // V)  # whole samples per call
+    for i in range(0, B, step):
+        rows = slice(i, min(i + step, B))
+        S = rows.stop - rows.start
+        # (B, K, ...) -> (S * V, K, ...): each sample's Gaussians once per view
+        g = [x[rows, None].expand(S, V, *x.shape[1:]).reshape(S * V, *x.shape[1:])
+             for x in (out.means, out.quats, out.scales, out.opacities, out.colors)]  # fmt: skip
+        r = rasterize(*g, b.sup_viewmat[rows].reshape(S * V, 4, 4), b.sup_K[rows].reshape(S * V, 3, 3), w, h)
+        rgb = r.color.reshape(S, V, h, w, 3).permute(0, 1, 4, 2, 3).clamp(0, 1)
+        true, mask = b.sup_rgb[rows], b.sup_mask[rows]
+        per_view["silhouette_iou"].append(silhouette_iou(r.alpha.reshape(S, V, h, w), mask[:, :, 0]))
+        per_view["psnr_masked"].append(masked_psnr(rgb, true, mask))
+        per_view["psnr_flat_oracle"].append(masked_psnr(flat_colour_views(true, mask), true, mask))
+    return {k: _nanmean(torch.cat(v), 1).numpy() for k, v in per_view.items()}
 
 
 # --- inference --------------------------------------------------------------------------------------------
 
 
 @torch.no_grad()
-def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: int = 0) -> dict:
-    """Predictions for a Batch as numpy: R (B, 3, 3), t (B, 3), size (B, 3), nocs (B, N, 3), and the Gaussians'
-    surface points (a list of (k_i, 3) canonical centres with opacity >= 0.5) when the model has a field.
+def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: int = 0,
+                  field: bool = False) -> dict:  # fmt: skip
+    """Predictions for a Batch as numpy: R (B, 3, 3), t (B, 3), size (B, 3), nocs (B, N, 3), and, when the model
+    has a field, the Gaussians' surface points (a list of (k_i, 3) canonical centres with opacity >= 0.5), the
+    list `empty` (no Gaussian reached 0.5) and, with field=True, the FIELD_KEYS (B,) arrays (`field_view_metrics`).
 
     pose_from: "head" (regressed) or "nocs" (pose_from_nocs on the predicted NOCS clipped to [0, 1], seeded
     per sample).
@@ -73,15 +161,18 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
             if not keep.any():
                 keep = torch.zeros_like(keep).index_fill_(0, o.topk(min(MIN_GAUSSIANS, len(o))).indices, True)
             res["surface"].append(out.means[i][keep].numpy())
+        if field:
+            res.update(field_view_metrics(out, b))
     return res
 
 
 def medoid_surfaces(train_instances: dict, max_instances: int = 16, n_select: int = 512) -> dict[int, np.ndarray]:
-    """{category id: (2048, 3) surface of that category's medoid training instance}.
+    """{category id: (2048, 3) surface of that category's medoid among the given instances}.
 
-    train_instances: a split's instances.npz (category_id (I,), surface (I, 2048, 3)). The medoid minimises the
-    mean Chamfer-L1 to the category's other training instances (the first `max_instances`), each compared on
-    `n_select` of its points (the choice only; the reported distances use all 2048).
+    train_instances: a split's instances.npz or the like (category_id (I,), surface (I, 2048, 3)). The medoid
+    minimises the mean Chamfer-L1 to the category's other instances (the first `max_instances`), each compared
+    on `n_select` of its points (the choice only; the reported distances use all 2048). `eval` uses
+    `canonical_medoid_surfaces()`, which is this function on the training shape seeds 0-15.
     """
     cats, surf = np.asarray(train_instances["category_id"]), np.asarray(train_instances["surface"])
     out = {}
@@ -91,11 +182,41 @@ def medoid_surfaces(train_instances: dict, max_instances: int = 16, n_select: in
             out[int(c)] = surf[idx[0]]
             continue
         sub = surf[idx][:, :n_select]
-        D = np.array(
-            [[float(chamfer_l1(sub[i], sub[j])) if i != j else 0.0 for j in range(len(idx))] for i in range(len(idx))]
-        )
+        D = np.zeros((len(idx), len(idx)))
+        for i in range(len(idx)):
+            for j in range(i + 1, len(idx)):  # Chamfer-L1 is symmetric (bit for bit): half the pairs suffice
+                D[i, j] = D[j, i] = float(chamfer_l1(sub[i], sub[j]))
         out[int(c)] = surf[idx[int(np.argmin(D.sum(1)))]]
     return out
+
+
+@lru_cache(maxsize=4)
+def _canonical_medoids(n_seeds: int) -> tuple:
+    from .categories import category_id
+    from .data import instance_surface
+    from .shapes import make_object
+
+    cats, surf = [], []
+    for name in CATEGORY_NAMES:
+        for seed in range(n_seeds):  # training shape seeds 0, 1, ... (data.instance_seed(i, "train") = i)
+            cats.append(category_id(name))
+            surf.append(instance_surface(make_object(name, seed), name, seed))
+    med = medoid_surfaces({"category_id": np.array(cats), "surface": np.stack(surf)}, max_instances=n_seeds)
+    for v in med.values():
+        v.setflags(write=False)  # shared by every caller through the cache
+    return tuple(sorted(med.items()))
+
+
+def canonical_medoid_surfaces(n_seeds: int = MEDOID_SEEDS) -> dict[int, np.ndarray]:
+    """{category id: (2048, 3) read-only surface of the category's medoid among the training shape seeds
+    0 .. n_seeds - 1}, for all six categories, independent of any dataset on disk.
+
+    The surfaces are exactly those make_data stores for these instances (data.instance_surface, seeded by
+    (category, seed) alone), so on a dataset with >= 16 training instances per category this is the medoid of
+    its training split. Costs about 3 s on one core (96 make_object calls, then 6 x 120 Chamfer distances on
+    512 points), once per process: the result is cached in memory.
+    """
+    return dict(_canonical_medoids(int(n_seeds)))
 
 
 def _group_metrics(iou, deg, cm) -> dict:
@@ -105,26 +226,59 @@ def _group_metrics(iou, deg, cm) -> dict:
     return m
 
 
+def _group_means(per: dict, sel: np.ndarray) -> dict:
+    """Shape and field metrics of the samples `sel`: means (NaN-skipping) of SHAPE_KEYS + FIELD_KEYS and the
+    count of empty fields, for the keys `per` has."""
+    m = {}
+    for k in SHAPE_KEYS + FIELD_KEYS:
+        if k in per:
+            v = np.asarray(per[k], dtype=np.float64)[sel]
+            m[k] = float(np.mean(v[~np.isnan(v)])) if (~np.isnan(v)).any() else float("nan")
+    if "empty" in per:
+        m["empty_fields"] = int(np.sum(np.asarray(per["empty"])[sel]))
+    return m
+
+
+def rear_views(gt_R, gt_t) -> np.ndarray:
+    """(B,) bool: the camera is behind the object, on the -z side of its canonical frame (the laptop's hinge side).
+
+    gt_R (B, 3, 3), gt_t (B, 3): object-to-camera poses. The camera centre in the object frame is -R^T t; a laptop's
+    front is +z (the user's side, categories.py) and its lid stands at the back, so from a camera with a negative z
+    there (behind the box centre) the lid's back hides the keyboard: the tilt of the base is then hard to see.
+    """
+    R, t = np.asarray(gt_R, np.float64), np.asarray(gt_t, np.float64)
+    centre = -np.einsum("bji,bj->bi", R, t)  # R^T (-t), (B, 3)
+    return centre[:, 2] < 0
+
+
 def summarise(per: dict) -> dict:
-    """Per-sample arrays -> {"overall", "per_category"} (metrics per category, then averaged over categories)."""
+    """Per-sample arrays -> {"overall", "per_category"} (metrics per category, then averaged over categories).
+
+    Each category's (and each group's) shape and field values are means over its samples; `overall` takes the
+    mean over the categories (not the groups), except `empty_fields`, a count summed over all samples. The groups:
+    mugs with the handle visible and hidden (scored `none` and `y-cone`), and laptops seen from behind
+    (`rear_views`) or not; each group also has its `share` of the category's samples.
+    """
     cats = np.asarray(per["category"])
     names = [n for n in CATEGORY_NAMES if n in set(cats.tolist())]
     per_cat = {}
     for n in names:
         sel = cats == n
-        m = _group_metrics(per["iou"][sel], per["rot_deg"][sel], per["trans_cm"][sel])
-        if "chamfer_l1" in per:
-            m["chamfer_l1"] = float(np.mean(per["chamfer_l1"][sel]))
-            m["chamfer_l1_medoid"] = float(np.mean(per["chamfer_l1_medoid"][sel]))
-            m["empty_fields"] = int(np.sum(per["empty"][sel]))
-        per_cat[n] = m
+        per_cat[n] = {**_group_metrics(per["iou"][sel], per["rot_deg"][sel], per["trans_cm"][sel]),
+                      **_group_means(per, sel)}  # fmt: skip
+        groups = []
         if n == "mug":
             hv = np.asarray(per["handle_visible"])
-            for label, s in (("mug (handle visible)", sel & hv), ("mug (handle hidden)", sel & ~hv)):
-                if s.any():
-                    per_cat[label] = _group_metrics(per["iou"][s], per["rot_deg"][s], per["trans_cm"][s])
+            groups = [("mug (handle visible)", sel & hv), ("mug (handle hidden)", sel & ~hv)]
+        if n == "laptop" and "gt_R" in per:
+            rear = rear_views(per["gt_R"], per["gt_t"])
+            groups = [("laptop (rear views)", sel & rear), ("laptop (other views)", sel & ~rear)]
+        for label, s in groups:
+            if s.any():
+                per_cat[label] = {**_group_metrics(per["iou"][s], per["rot_deg"][s], per["trans_cm"][s]),
+                                  **_group_means(per, s), "share": float(s.sum() / sel.sum())}  # fmt: skip
     overall = metrics_from_errors(per["iou"], per["rot_deg"], per["trans_cm"], cats)
-    for k in ("rot_deg_mean", "trans_cm_mean", "iou_mean", "chamfer_l1", "chamfer_l1_medoid"):
+    for k in ["rot_deg_mean", "trans_cm_mean", "iou_mean"] + SHAPE_KEYS + FIELD_KEYS:
         if k in per_cat[names[0]]:
             overall[k] = float(np.mean([per_cat[n][k] for n in names]))
     overall["n"] = int(len(cats))
@@ -133,19 +287,24 @@ def summarise(per: dict) -> dict:
     return {"overall": overall, "per_category": per_cat}
 
 
-def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | None = None, seed: int = 0) -> dict:
+def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | None = None, seed: int = 0,
+                     field_metrics: bool = True) -> dict:  # fmt: skip
     """Score (Batch, image_features or None, instance surfaces (B, 2048, 3) or None) triples.
 
+    medoids: {category id: (2048, 3)} shape reference (e.g. canonical_medoid_surfaces()); without it no Chamfer
+    is reported. field_metrics: render the field from the supervision views for FIELD_KEYS (models with a
+    field; the shipped model's 1,728 Gaussians x 8 views x 120 samples add about 1 s to the 2 s of the rest on
+    one core; False skips it).
     Returns {"overall", "per_category", "per_sample"} (per_sample: numpy arrays, one entry per sample).
     """
     keys = ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "chamfer_l1", "chamfer_l1_medoid",
-            "empty", "R", "t", "size", "gt_R", "gt_t", "gt_size", "index")  # fmt: skip
+            "empty", *FIELD_KEYS, "R", "t", "size", "gt_R", "gt_t", "gt_size", "index")  # fmt: skip
     acc = {k: [] for k in keys}
     medoid_cache = {}
     n_done = 0
     model.eval()
     for b, feats, surfaces in batches:
-        p = predict_batch(model, b, pose_from, feats, seed=seed + n_done)
+        p = predict_batch(model, b, pose_from, feats, seed=seed + n_done, field=field_metrics)
         e = pose_errors(p["R"], p["t"], p["size"], b.R.numpy(), b.t.numpy(), b.size.numpy(), b.sym)
         acc["category"] += [CATEGORY_NAMES[int(c)] for c in b.category_id]
         acc["sym"] += list(b.sym)
@@ -165,6 +324,9 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
                         medoid_cache[key] = float(chamfer_l1(medoids[key[0]], surfaces[i]))
                     acc["chamfer_l1_medoid"].append(medoid_cache[key])
             acc["empty"] += p["empty"]
+        for k in FIELD_KEYS:
+            if k in p:
+                acc[k] += list(p[k])
         n_done += len(b)
     per = {k: np.asarray(v) for k, v in acc.items() if len(v)}
     if "chamfer_l1_medoid" not in per:
@@ -175,8 +337,9 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
 
 
 def evaluate_indices(model, ds, indices, pose_from: str = "head", features=None, batch_size: int = 32,
-                     medoids: dict | None = None, seed: int = 0) -> dict:  # fmt: skip
-    """Score samples `indices` of a LegauDataset split (features: optional cached (n, C, h, w) image features)."""
+                     medoids: dict | None = None, seed: int = 0, field_metrics: bool = True) -> dict:  # fmt: skip
+    """Score samples `indices` of a LegauDataset split (features: optional cached (n, C, h, w) image features;
+    medoids and field_metrics as in `evaluate_batches`)."""
     indices = np.asarray(indices, dtype=np.int64)
     surf = ds.instances["surface"]
 
@@ -187,7 +350,7 @@ def evaluate_indices(model, ds, indices, pose_from: str = "head", features=None,
             f = None if features is None else torch.from_numpy(np.ascontiguousarray(features[idx])).float()
             yield b, f, surf[b.instance_id.numpy()]
 
-    res = evaluate_batches(model, gen(), pose_from, medoids, seed)
+    res = evaluate_batches(model, gen(), pose_from, medoids, seed, field_metrics)
     res["per_sample"]["index"] = indices
     return res
 
@@ -209,16 +372,26 @@ def format_tables(res: dict, title: str = "") -> str:
         return "\n".join(lines)
 
     pct = lambda m, k: f"{100 * m[k]:.1f}" if k in m else ""  # noqa: E731
-    num = lambda m, k: f"{m[k]:.4f}" if k in m else ""  # noqa: E731
     cm = lambda m, k: f"{m[k]:.2f}" if k in m else ""  # noqa: E731
     out = [f"### {title}" if title else "", "Paper layout (%, per category, mean over categories):", "",
            table([(k, k) for k in TABLE_KEYS], pct), "", "Accuracies (%) and mean errors:", "",
            table([(k, k) for k in ACC_KEYS] + [("rot err (deg)", "rot_deg_mean"), ("rot median (deg)", "rot_deg_median"),
                                                  ("trans err (cm)", "trans_cm_mean")], lambda m, k: pct(m, k) if k in ACC_KEYS else cm(m, k))]  # fmt: skip
-    if "chamfer_l1" in res["overall"]:
-        out += ["", "Shape: Chamfer-L1 (canonical units, diagonal 1) of the opaque Gaussians vs the medoid training shape:",
-                "", table([("Gaussians", "chamfer_l1"), ("medoid shape", "chamfer_l1_medoid"), ("empty fields", "empty_fields")],
-                          lambda m, k: (str(m[k]) if k == "empty_fields" else num(m, k)) if k in m else "")]  # fmt: skip
+    shape_cols = [("Chamfer Gaussians", "chamfer_l1"), ("Chamfer medoid shape", "chamfer_l1_medoid"),
+                  ("empty fields", "empty_fields"), ("silhouette IoU", "silhouette_iou"),
+                  ("PSNR masked (dB)", "psnr_masked"), ("PSNR flat oracle (dB)", "psnr_flat_oracle")]  # fmt: skip
+    shape_cols = [(c, k) for c, k in shape_cols if k in res["overall"]]
+    digits = {"chamfer_l1": 4, "chamfer_l1_medoid": 4, "silhouette_iou": 3, "psnr_masked": 2, "psnr_flat_oracle": 2}
+
+    def shape_fmt(m, k):
+        return "" if k not in m else str(m[k]) if k == "empty_fields" else f"{m[k]:.{digits[k]}f}"
+
+    if shape_cols:
+        out += ["", "Shape and field: Chamfer-L1 (canonical units, diagonal 1) of the opaque Gaussians and of the "
+                "category's medoid training shape to the true surface; the field rendered from the supervision views: "
+                "silhouette IoU (alpha > 0.5) and RGB PSNR inside the true mask, against a flat-colour oracle "
+                "(each view in the object's true mean colour):",
+                "", table(shape_cols, shape_fmt)]  # fmt: skip
     return "\n".join(out).strip() + "\n"
 
 
@@ -283,7 +456,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m legau_min eval", description=main.__doc__)
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
     ap.add_argument("--data", default=str(SAMPLES_DIR), help="dataset root (default: data_samples/legau_samples)")
-    ap.add_argument("--split", default="val", help="split to score (default: val, the held-out instances)")
+    ap.add_argument("--split", default="val",
+                    help="split to score: train, val (default, held-out shapes) or test (held-out shapes nobody "
+                         "tunes on; make-data --test-instances-per-category writes it)")  # fmt: skip
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"], help="regressed pose or NOCS + Umeyama")
     ap.add_argument("--json", default=None, help="write the JSON here (and the markdown tables beside it, .md)")
     ap.add_argument("--max-samples", type=int, default=None, help="score only this many (evenly spaced) samples")
@@ -303,14 +478,19 @@ def main(argv=None) -> int:
         default=None,
         help="--meshes: bounding-box diagonal in metres (default: the category's range)",
     )
+    ap.add_argument("--no-field-metrics", action="store_true", help="skip rendering the field (silhouette IoU, PSNR)")
     a = ap.parse_args(argv)
     torch.set_num_threads(a.threads)
+    ds = None
+    if not a.meshes:
+        try:  # before the checkpoint: a wrong --split should fail fast, naming the splits there are
+            ds = LegauDataset(a.data, a.split)
+        except FileNotFoundError as e:
+            ap.error(str(e))
     model, blob = load_checkpoint(a.checkpoint)
-    train_root = Path(a.data) / "train"
-    medoids = None
-    if train_root.is_dir():
-        with np.load(train_root / "instances.npz") as f:
-            medoids = medoid_surfaces({"category_id": f["category_id"], "surface": f["surface"]})
+    t0 = time.perf_counter()
+    medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset
+    print(f"medoid shapes of training seeds 0-{MEDOID_SEEDS - 1}: {time.perf_counter() - t0:.1f} s")
     if a.meshes:
         if a.category is None:
             raise SystemExit("--meshes needs --category NAME (the category of every mesh in the folder)")
@@ -319,14 +499,15 @@ def main(argv=None) -> int:
         if not paths:
             raise SystemExit(f"no mesh files ({', '.join(sorted(exts))}) in {a.meshes}")
         res = evaluate_batches(model, mesh_batches(paths, a.category, a.up, a.front, a.samples, a.seed, a.size,
-                                                   a.batch_size), a.pose_from, medoids, a.seed)  # fmt: skip
+                                                   a.batch_size), a.pose_from, medoids, a.seed,
+                               not a.no_field_metrics)  # fmt: skip
         where = f"{len(paths)} meshes in {a.meshes} x {a.samples} poses"
     else:
-        ds = LegauDataset(a.data, a.split)
         idx = np.arange(len(ds))
         if a.max_samples is not None and a.max_samples < len(ds):
             idx = np.unique(np.linspace(0, len(ds) - 1, a.max_samples).round().astype(np.int64))
-        res = evaluate_indices(model, ds, idx, a.pose_from, None, a.batch_size, medoids, a.seed)
+        res = evaluate_indices(model, ds, idx, a.pose_from, None, a.batch_size, medoids, a.seed,
+                               not a.no_field_metrics)  # fmt: skip
         where = f"{len(idx)} samples of {ds.root}"
     res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from}
     title = f"{Path(a.checkpoint).name} (step {blob['step']}), pose from {a.pose_from}, {where}"
@@ -337,5 +518,6 @@ def main(argv=None) -> int:
     return 0
 
 
-__all__ = ["METRIC_KEYS", "TABLE_KEYS", "evaluate_batches", "evaluate_indices", "format_tables", "medoid_surfaces",
-           "predict_batch", "summarise", "write_results"]  # fmt: skip
+__all__ = ["FIELD_KEYS", "METRIC_KEYS", "TABLE_KEYS", "canonical_medoid_surfaces", "evaluate_batches",
+           "evaluate_indices", "field_view_metrics", "flat_colour_views", "format_tables", "masked_psnr",
+           "medoid_surfaces", "predict_batch", "silhouette_iou", "summarise", "write_results"]  # fmt: skip

@@ -1,6 +1,7 @@
 """Evaluation: an oracle that returns the ground truth scores perfectly, the NOCS baseline on true NOCS is
 near-perfect, the per-category averaging and the mug split match hand computations, the medoid is found by
-brute force, and --meshes renders the user's mesh at the requested size."""
+brute force (also the canonical one of training seeds 0-15), the field's silhouette IoU and PSNR match numpy
+loops and fields whose images are known by hand, and --meshes renders the user's mesh at the requested size."""
 
 import json
 from types import SimpleNamespace
@@ -10,12 +11,17 @@ import pytest
 import torch
 import trimesh
 
-from legau_min.data import SAMPLES_DIR, LegauDataset
+from legau_min.data import SAMPLES_DIR, DataConfig, LegauDataset, make_instance
 from legau_min.evaluate import (
+    FIELD_KEYS,
+    canonical_medoid_surfaces,
     evaluate_indices,
+    flat_colour_views,
     format_tables,
+    masked_psnr,
     medoid_surfaces,
     mesh_batches,
+    silhouette_iou,
     summarise,
     write_results,
 )
@@ -30,7 +36,7 @@ def ds():
 
 
 class Oracle:
-    """Returns the ground truth of the batch (and the true surface as fully opaque Gaussians)."""
+    """Returns the ground truth of the batch (and the true surface as fully opaque, small grey Gaussians)."""
 
     def __init__(self, ds, nocs_only=False):
         self.surface = torch.as_tensor(ds.instances["surface"])
@@ -43,8 +49,29 @@ class Oracle:
         s = self.surface[b.instance_id]
         B = len(b)
         R = b.R if not self.nocs_only else torch.eye(3).expand(B, 3, 3)
+        n = s.shape[:2]
         return SimpleNamespace(nocs=b.nocs, rotation=R, translation=b.t, size=b.size, means=s,
-                               opacities=torch.ones(s.shape[:2]))  # fmt: skip
+                               quats=torch.tensor([1.0, 0, 0, 0]).expand(*n, 4), scales=torch.full((*n, 3), 0.01),
+                               opacities=torch.ones(n), colors=torch.full((*n, 3), 0.5))  # fmt: skip
+
+
+class FlatField(Oracle):
+    """One huge opaque Gaussian per sample, coloured like view 0 of its instance: every supervision view renders
+    (almost) exactly that flat colour everywhere (alpha 0.996-0.999 over the 32 x 32 view). With opacity 0 the
+    field is empty: alpha 0 and a black image."""
+
+    def __init__(self, ds, opacity=1.0):
+        super().__init__(ds)
+        self.opacity = opacity
+
+    def __call__(self, b, image_features=None):
+        o = super().__call__(b, image_features)
+        B = len(b)
+        m = b.sup_mask[:, 0].float()  # (B, 1, h, w)
+        colour = (b.sup_rgb[:, 0] * m).sum((-2, -1)) / m.sum((-2, -1))  # (B, 3) mean colour of view 0
+        o.means, o.quats = torch.zeros(B, 1, 3), torch.tensor([[[1.0, 0, 0, 0]]]).expand(B, 1, 4)
+        o.scales, o.opacities, o.colors = torch.full((B, 1, 3), 10.0), torch.full((B, 1), self.opacity), colour[:, None]
+        return o
 
 
 def test_oracle_scores_perfectly(ds):
@@ -55,6 +82,9 @@ def test_oracle_scores_perfectly(ds):
         assert o[k] == pytest.approx(1.0), k
     assert o["chamfer_l1"] == pytest.approx(0.0, abs=1e-9) and o["empty_fields"] == 0
     assert o["n"] == len(idx)
+    # the true surface splatted with small Gaussians covers the true silhouette, wider by about half a pixel at
+    # the rims (the splatter's 0.3 px^2 blur), which at 32 x 32 costs a quarter of the IoU
+    assert 0.65 < o["silhouette_iou"] <= 1 and 0.65 < res["per_sample"]["silhouette_iou"].min()
     assert set(res["per_category"]) >= {"bottle", "bowl", "camera", "can", "laptop", "mug"}
 
 
@@ -86,6 +116,114 @@ def test_summarise_matches_hand_computation():
     assert res["overall"]["rot_deg_mean"] == pytest.approx((per["rot_deg"][:6].mean() + per["rot_deg"][6:].mean()) / 2)
 
 
+def test_silhouette_iou_and_psnr_match_numpy_loops():
+    rng = np.random.default_rng(3)
+    V, h, w = 5, 6, 7
+    alpha = rng.uniform(0, 1, (V, h, w))
+    mask = rng.uniform(size=(V, h, w)) < 0.4
+    rgb, true = rng.uniform(0, 1, (V, 3, h, w)), rng.uniform(0, 1, (V, 3, h, w))
+    alpha[1], mask[1] = 0.2, False  # both empty: IoU 1, no pixel for PSNR
+    mask[2] = False  # empty mask, something drawn: IoU 0
+    rgb[3] = true[3]  # perfect colour: MSE 0, clamped at 1e-10 -> 100 dB
+    iou = silhouette_iou(torch.tensor(alpha), torch.tensor(mask)).numpy()
+    psnr = masked_psnr(torch.tensor(rgb), torch.tensor(true), torch.tensor(mask[:, None])).numpy()
+    flat = flat_colour_views(torch.tensor(true), torch.tensor(mask[:, None])).numpy()
+    for v in range(V):
+        inter = union = 0
+        se, n = 0.0, 0
+        for i in range(h):
+            for j in range(w):
+                inter += (alpha[v, i, j] > 0.5) and mask[v, i, j]
+                union += (alpha[v, i, j] > 0.5) or mask[v, i, j]
+                if mask[v, i, j]:
+                    se += sum((rgb[v, c, i, j] - true[v, c, i, j]) ** 2 for c in range(3))
+                    n += 3
+                    for c in range(3):  # the oracle's colour: the channel's mean over the mask's pixels
+                        assert flat[v, c, i, j] == pytest.approx(true[v, c][mask[v]].mean())
+        assert iou[v] == pytest.approx(inter / union if union else 1.0)
+        if n:
+            assert psnr[v] == pytest.approx(10 * np.log10(1 / max(se / n, 1e-10)))
+        else:
+            assert np.isnan(psnr[v])
+    assert iou[1] == 1.0 and iou[2] == 0.0 and psnr[3] == pytest.approx(100.0)
+
+
+def _hand_psnr(img, true, mask):
+    """PSNR over the mask's pixels x 3 channels of (3, h, w) images, numpy."""
+    return 10 * np.log10(1 / np.mean((img - true)[:, mask] ** 2))
+
+
+def test_field_metrics_of_known_images(ds):
+    """An empty field renders black (alpha 0): IoU 0 and the PSNR of a black image; a flat field renders the view-0
+    mean colour everywhere: IoU = mask area / view area, and the PSNR of that flat image, per view by hand."""
+    idx = np.array([0, 37, 75, 119])
+    b = ds.batch(idx)
+    true, mask = b.sup_rgb.double().numpy(), b.sup_mask[:, :, 0].numpy()
+    B, V = true.shape[:2]
+    res = evaluate_indices(FlatField(ds, opacity=0.0), ds, idx)["per_sample"]
+    assert np.all(res["empty"]) and np.allclose(res["silhouette_iou"], 0.0)
+    black = [[_hand_psnr(0 * true[i, v], true[i, v], mask[i, v]) for v in range(V)] for i in range(B)]
+    assert np.allclose(res["psnr_masked"], np.mean(black, 1))
+    oracle = [[_hand_psnr(np.broadcast_to(true[i, v][:, mask[i, v]].mean(1)[:, None, None], true[i, v].shape),
+                          true[i, v], mask[i, v]) for v in range(V)] for i in range(B)]  # fmt: skip
+    assert np.allclose(res["psnr_flat_oracle"], np.mean(oracle, 1))
+    assert np.all(res["psnr_flat_oracle"] > res["psnr_masked"])  # the mean colour beats black
+
+    res = evaluate_indices(FlatField(ds), ds, idx)["per_sample"]
+    assert np.allclose(res["silhouette_iou"], mask.mean((2, 3)).mean(1))
+    flat = [[_hand_psnr(np.broadcast_to(true[i, 0][:, mask[i, 0]].mean(1)[:, None, None], true[i, v].shape),
+                        true[i, v], mask[i, v]) for v in range(V)] for i in range(B)]  # fmt: skip
+    assert np.allclose(res["psnr_masked"], np.mean(flat, 1), atol=0.05)  # alpha 0.996-0.999, not 1
+    assert np.allclose(res["psnr_flat_oracle"], np.mean(oracle, 1))  # the oracle does not depend on the model
+    off = evaluate_indices(FlatField(ds), ds, idx, field_metrics=False)
+    assert not set(FIELD_KEYS) & (set(off["per_sample"]) | set(off["overall"]))
+
+
+def test_laptop_rear_views_by_hand():
+    """A camera behind the laptop (its centre at object z < 0) sees the lid's back: the 'laptop (rear views)' group."""
+    from legau_min.evaluate import rear_views
+
+    def rot_y(deg):
+        a = np.deg2rad(deg)
+        return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+    # the object 1 m ahead; R = I: its +z (front) points away from the camera, so the camera is behind it
+    Rs = np.stack([np.eye(3), rot_y(180), rot_y(80), rot_y(100)])
+    ts = np.tile([0.0, 0.0, 1.0], (4, 1))
+    # camera centre in the object frame = -R^T t = -(third row of R): z = -cos(angle)
+    assert rear_views(Rs, ts).tolist() == [True, False, True, False]
+    per = {"category": np.array(["laptop"] * 4 + ["can"]), "iou": np.full(5, 0.8), "rot_deg": np.array([20, 1, 3, 4, 1.0]),
+           "trans_cm": np.ones(5), "handle_visible": np.ones(5, bool), "gt_R": np.concatenate([Rs, np.eye(3)[None]]),
+           "gt_t": np.concatenate([ts, ts[:1]])}  # fmt: skip
+    res = summarise(per)["per_category"]
+    rear, other = res["laptop (rear views)"], res["laptop (other views)"]
+    assert rear["n"] == 2 and rear["share"] == 0.5 and rear["10deg5cm"] == 0.5 and other["10deg5cm"] == 1.0
+
+
+def test_field_and_shape_metrics_combine_per_category_then_over_categories():
+    rng = np.random.default_rng(2)
+    cats = np.array(["mug"] * 6 + ["can"] * 4 + ["bowl"] * 2)
+    hv = np.array([1, 1, 0, 1, 0, 0] + [1] * 6, bool)
+    per = {"category": cats, "iou": rng.uniform(0.3, 1, 12), "rot_deg": rng.uniform(0, 20, 12),
+           "trans_cm": rng.uniform(0, 6, 12), "handle_visible": hv,
+           "empty": np.array([0, 1, 0, 0, 1, 1, 0, 0, 0, 1, 0, 0], bool)}  # fmt: skip
+    for k in ["chamfer_l1", "chamfer_l1_medoid"] + FIELD_KEYS:
+        per[k] = rng.uniform(0, 30, 12)
+    res = summarise(per)
+    groups = {"mug": np.arange(6), "can": np.arange(6, 10), "bowl": np.arange(10, 12),
+              "mug (handle visible)": np.array([0, 1, 3]), "mug (handle hidden)": np.array([2, 4, 5])}  # fmt: skip
+    for name, sel in groups.items():
+        m = res["per_category"][name]
+        for k in ["chamfer_l1", "chamfer_l1_medoid"] + FIELD_KEYS:
+            assert m[k] == pytest.approx(per[k][sel].mean()), (name, k)
+        assert m["empty_fields"] == per["empty"][sel].sum()
+    o = res["overall"]
+    for k in ["chamfer_l1", "chamfer_l1_medoid"] + FIELD_KEYS:  # the three categories weigh the same
+        want = (per[k][:6].mean() + per[k][6:10].mean() + per[k][10:].mean()) / 3
+        assert o[k] == pytest.approx(want), k
+    assert o["empty_fields"] == 4  # a count over all samples, not a mean
+
+
 def test_medoid_by_brute_force():
     rng = np.random.default_rng(1)
     base = rng.normal(size=(64, 3))
@@ -98,15 +236,42 @@ def test_medoid_by_brute_force():
     assert np.array_equal(med[0], surf[1]) and np.array_equal(med[1], surf[3])
 
 
+def _chamfer_numpy(a, b):
+    d = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1))
+    return (d.min(1).mean() + d.min(0).mean()) / 2
+
+
+def test_canonical_medoid_is_the_brute_force_medoid_of_training_seeds_0_to_15():
+    """For the mug: the medoid of make_instance's surfaces of seeds 0-15 (chosen on their first 512 points),
+    whatever dataset is evaluated; cached (the second call is instant) and read-only."""
+    import time
+
+    med = canonical_medoid_surfaces()
+    assert sorted(med) == list(range(6))
+    surf = np.stack([make_instance("mug", s, DataConfig())[1]["surface"] for s in range(16)]).astype(np.float64)
+    sub = surf[:, :512]
+    D = np.array([[_chamfer_numpy(sub[i], sub[j]) for j in range(16)] for i in range(16)])
+    assert np.array_equal(med[5], surf[np.argmin(D.sum(1))].astype(np.float32))  # mug = category 5
+    t0 = time.perf_counter()
+    again = canonical_medoid_surfaces()
+    assert time.perf_counter() - t0 < 0.01 and again[5] is med[5]
+    with pytest.raises(ValueError):
+        again[5][0, 0] = 1.0  # shared through the cache: nobody may change it
+
+
 def test_tables_and_json(tmp_path, ds):
     res = evaluate_indices(Oracle(ds), ds, np.arange(0, len(ds), 12), medoids=medoid_surfaces(ds.instances))
     md = format_tables(res, "oracle")
-    for k in ("AUC@IoU25", "VUS@10deg5cm", "5deg2cm", "mug (handle", "medoid shape"):
+    for k in ("AUC@IoU25", "VUS@10deg5cm", "5deg2cm", "mug (handle", "medoid shape", "silhouette IoU",
+              "PSNR masked (dB)", "PSNR flat oracle (dB)"):  # fmt: skip
         assert k in md
     write_results(res, tmp_path / "r.json", "oracle")
     j = json.loads((tmp_path / "r.json").read_text())
     assert j["overall"]["IoU50"] == pytest.approx(1.0) and "chamfer_l1" in j["overall"]
     assert "camera" in j["per_category"] and (tmp_path / "r.md").read_text() == md
+    for name, m in [("overall", j["overall"]), *j["per_category"].items()]:  # mug groups included
+        for k in ["chamfer_l1", "chamfer_l1_medoid", "empty_fields"] + FIELD_KEYS:
+            assert k in m and np.isfinite(m[k]), (name, k)
 
 
 def test_mesh_batches_render_the_users_mesh_at_the_given_size(tmp_path):
@@ -144,3 +309,27 @@ def test_cli_on_samples_and_on_meshes(tmp_path, capsys):
     assert main(["--checkpoint", str(ck), "--meshes", str(mesh_dir), "--category", "can", "--samples", "2",
                  "--size", "0.15", "--json", str(tmp_path / "m.json")]) == 0  # fmt: skip
     assert json.loads((tmp_path / "m.json").read_text())["overall"]["n"] == 2
+
+
+def test_cli_scores_a_test_split_and_names_the_splits_present(tmp_path, capsys):
+    from legau_min.data import make_dataset
+    from legau_min.encoder import load_image_encoder
+    from legau_min.evaluate import main
+    from legau_min.model import LEGAU, Config
+    from legau_min.train import save_checkpoint
+
+    torch.manual_seed(0)
+    ck = tmp_path / "m.pt"
+    save_checkpoint(ck, LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()), step=5)
+    make_dataset(tmp_path / "d", ["can", "mug"], 1, 2, 1, 2, seed=0, progress=False, test_instances_per_category=1,
+                 test_samples_per_instance=3)  # fmt: skip
+    assert main(["--checkpoint", str(ck), "--data", str(tmp_path / "d"), "--split", "test",
+                 "--json", str(tmp_path / "t.json")]) == 0  # fmt: skip
+    j = json.loads((tmp_path / "t.json").read_text())
+    assert j["overall"]["n"] == 6 and j["meta"]["data"].endswith("test")
+    assert all(k in j["overall"] for k in ["chamfer_l1_medoid", *FIELD_KEYS])  # medoids without a train/ split
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as e:
+        main(["--checkpoint", str(ck), "--data", str(tmp_path / "d"), "--split", "tset"])
+    assert e.value.code == 2
+    assert "no split 'tset'" in (err := capsys.readouterr().err) and "the splits present are test, train, val" in err
