@@ -74,6 +74,8 @@ class Config:
     n_freqs: int = 6  # Fourier frequencies of the positional features (xyz of local tokens, uv of texels)
     # --- local embedding ---
     pointnet_hidden: tuple = (64, 128)  # PointNet 3 -> h1 -> h2 (then -> C with the max-pooled global feature)
+    point_rgb: bool = True  # the observed colour at each point's pixel joins its image features (see LEGAU)
+    colour_from_points: bool = True  # Gaussian colours are residuals around the points' mean observed colour
     plane_res: int = 8  # R: each plane is R x R texels, and there are R*R local tokens (one reshape for both)
     n_interp: int = 3  # refined tokens are interpolated back to each point from its n_interp nearest
     # --- field embedding and Gaussians ---
@@ -86,6 +88,7 @@ class Config:
     offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
     scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
     init_opacity: float = 0.1  # opacity at initialisation (mostly transparent, GUIDE section 3)
+    opacity_gain: float = 10.0  # opacity = sigmoid(gain raw + logit(init)): it learns gain x faster (as 3DGS's lr)
     # --- text ---
     use_text: bool = True  # ablation: False = no text at all; the category enters only via the mean size
     text_mode: str = "adaln"  # "cross1" (paper, one token), "cross" (all T prompts) or "adaln" (see docstring)
@@ -486,13 +489,16 @@ class GaussianDecoder(nn.Module):
       means (B, K, 3)      grid centre + offset, |offset| <= offset_cells cells per axis (tanh bound)
       quats (B, K, 4)      (w, x, y, z), normalize(raw + (1, 0, 0, 0)): identity at initialisation
       scales (B, K, 3)     linear, cell * (lo + (hi - lo) sigmoid(raw)), with cell the geometric-mean cell side
-      opacities (B, K)     sigmoid(raw + logit(init_opacity)): mostly transparent at initialisation
-      colors (B, K, 3)     sigmoid(raw), RGB in [0, 1]
+      opacities (B, K)     sigmoid(opacity_gain raw + logit(init_opacity)): mostly transparent at initialisation;
+                           the gain lets opacity move faster than the other attributes (3DGS gives opacity its
+                           own, much larger learning rate), so the silhouette is learned before the field fades
+      colors (B, K, 3)     sigmoid(raw + logit(base colour)), RGB in [0, 1]: a residual around the observed points'
+                           mean colour (as translation is a residual around their centroid); grey without it
       features (B, K, C_f) linear (None when semantic_features is off)
     The K centres are a regular gx x gy x gz grid (`centres`, (K, 3), x slowest, z fastest), where the triplane is
     sampled by `sample_triplane_grid` (equal to `sample_triplane` at the centres, much cheaper). The last layer
     is zero-initialised, so every Gaussian starts identical (centred in its cell, 0.6 cell wide, opacity
-    0.1, grey), except the feature rows, which get a small random init: a cosine loss has no useful gradient
+    0.1, in the base colour), except the feature rows, which get a small random init: a cosine loss has no useful gradient
     at an all-zero feature.
     """
 
@@ -516,7 +522,9 @@ class GaussianDecoder(nn.Module):
         if self.n_feat:
             nn.init.normal_(self.out.weight[-self.n_feat :], std=0.1)
 
-    def forward(self, plane_tokens: torch.Tensor) -> dict:
+    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None) -> dict:
+        """plane_tokens (B, 3, R, R, C); base_colour (B, 3) in (0, 1) or None: the colour every Gaussian starts from
+        (the observed points' mean colour, Config.colour_from_points), else grey 0.5."""
         cfg = self.cfg
         B = plane_tokens.shape[0]
         planes = self.to_planes(plane_tokens)  # (B, 3, R, R, C_F)
@@ -529,8 +537,8 @@ class GaussianDecoder(nn.Module):
             means=self.centres + torch.tanh(off) * cfg.offset_cells * self.cell,
             quats=F.normalize(q + q.new_tensor([1.0, 0.0, 0.0, 0.0]), dim=-1),
             scales=cell * (lo + (hi - lo) * torch.sigmoid(s)),
-            opacities=torch.sigmoid(o[..., 0] + math.log(cfg.init_opacity / (1 - cfg.init_opacity))),
-            colors=torch.sigmoid(c),
+            opacities=torch.sigmoid(cfg.opacity_gain * o[..., 0] + math.log(cfg.init_opacity / (1 - cfg.init_opacity))),
+            colors=torch.sigmoid(c if base_colour is None else c + torch.logit(base_colour.clamp(0.02, 0.98))[:, None]),
             features=f if self.n_feat else None,
         )
 
@@ -619,6 +627,20 @@ class LEGAUOutput:
     extras: dict = field(default_factory=dict)  # anything else a caller asked to inspect
 
 
+def scale_grad(x: torch.Tensor, factor: float) -> torch.Tensor:
+    """x in the forward pass; factor * (incoming gradient) in the backward pass.
+
+    Written as x.detach() + factor (x - x.detach()): the value is exactly x, and the only path that carries a
+    gradient is multiplied by factor. factor = 1 returns x itself (no extra nodes), factor = 0 detaches.
+    """
+    if factor == 1.0:
+        return x
+    if factor == 0.0:
+        return x.detach()
+    d = x.detach()
+    return d + factor * (x - d)
+
+
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ValueError(msg)
@@ -689,6 +711,11 @@ class LEGAU(nn.Module):
     encoder (encoder.load_image_encoder(cfg.image_encoder), or the module passed as `image_encoder`) runs under
     no_grad and stays in eval mode; its features can also be passed precomputed as `image_features`
     (B, C_img, H', W') to skip it (they can be cached: the encoder never changes).
+    With `point_rgb` each point's image feature is extended by the crop's colour at its pixel (3 numbers): the
+    paper's DINOv2 features carry colour, the small stand-in CNN explains only about half of it (a ridge probe:
+    held-out R^2 0.51, GUIDE section 9), and the field's Gaussians can learn their colours only from what the
+    tokens carry. With `colour_from_points` the Gaussians' colours are residuals around the points' mean
+    observed colour: the first model, without it, learned one dark grey for every object (GUIDE section 9).
     With use_text the category reaches the network only through the text embedding; the size residual
     is added to the category's mean size (looked up by id, the one place the id is read). With use_text off the
     category enters only through that mean size.
@@ -716,7 +743,7 @@ class LEGAU(nn.Module):
             f"Config.mean_sizes must be (n_categories={cfg.n_categories}, 3) metres, got {tuple(sizes.shape)}",
         )
         self.register_buffer("mean_sizes", sizes)
-        self.local = LocalEmbedding(cfg, image_encoder.out_dim)
+        self.local = LocalEmbedding(cfg, image_encoder.out_dim + (3 if cfg.point_rgb else 0))
         self.text = TextEmbedding(cfg) if cfg.use_text else None
         self.field = TriplaneField(cfg) if cfg.use_field else None
         self.group_embed = nn.Parameter(0.02 * torch.randn(4, C))  # planes xy, xz, yz, local tokens
@@ -736,9 +763,13 @@ class LEGAU(nn.Module):
         ps = self.parameters() if trainable else self.image_encoder.parameters()
         return sum(p.numel() for p in ps if p.requires_grad == trainable)
 
-    def forward(self, batch, image_features: torch.Tensor | None = None) -> LEGAUOutput:
+    def forward(self, batch, image_features: torch.Tensor | None = None, field_grad_scale: float = 1.0) -> LEGAUOutput:
         """batch: rgb (B, 3, H, W), points (B, N, 3), uv (B, N, 2), category_id (B,), text_emb (B, T, D)
         (checked by `check_batch`); image_features: optional (B, C_img, H', W') encoder output for batch.rgb.
+        field_grad_scale: the factor on the gradient that the Gaussian decoder sends back into the shared trunk
+        (the refined plane tokens); the forward values are unchanged, and the decoder itself gets its full
+        gradient. 1 is the plain multi-task sum, 0 a stop-gradient; training's loss balancing sets it
+        (`LossWeights.render_to_trunk`, see losses.py).
         Returns a LEGAUOutput (shapes in its definition)."""
         cfg = self.cfg
         check_batch(batch, cfg, image_features)
@@ -750,6 +781,9 @@ class LEGAU(nn.Module):
         with torch.no_grad():
             feats = self.image_encoder(rgb) if image_features is None else image_features
             img = sample_features(feats, uv, (H, W))  # (B, N, C_img), GUIDE section 3
+            point_rgb = sample_features(rgb, uv, (H, W))  # (B, N, 3) the colour at each point's pixel
+            if cfg.point_rgb:  # the pixel's own colour: the small frozen CNN keeps only about half of it
+                img = torch.cat([img, point_rgb], -1)  # (B, N, C_img + 3)
         centroid = points.mean(1)  # (B, 3): translation is predicted relative to it
         p = (points - centroid[:, None]) / cfg.point_scale  # (B, N, 3)
         local, point_feats, centre_idx, interp = self.local(p, img)
@@ -781,6 +815,7 @@ class LEGAU(nn.Module):
         )
         if self.field is not None:
             out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
-            for k, v in self.gaussians(out.plane_tokens).items():
+            base = point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
+            for k, v in self.gaussians(scale_grad(out.plane_tokens, field_grad_scale), base).items():
                 setattr(out, k, v)
         return out

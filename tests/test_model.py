@@ -19,6 +19,7 @@ from legau_min.model import (
     nearest_centres,
     sample_triplane,
     sample_triplane_grid,
+    scale_grad,
 )
 
 torch.set_num_threads(1)
@@ -50,6 +51,16 @@ def make_batch(B=2, N=1024, H=64, T=4, D=384, seed=0):
         category_id=torch.arange(B) % 6,
         text_emb=torch.randn(B, T, D, generator=g) / 20,
     )
+
+
+def bilinear_rgb(img, u, v):
+    """img (3, H, W) read at continuous pixel coordinates (u, v), pixel centres at i + 0.5, edges held: by hand."""
+    H, W = img.shape[-2:]
+    x, y = min(max(u - 0.5, 0), W - 1), min(max(v - 0.5, 0), H - 1)  # continuous index between pixel centres
+    x0, y0 = min(int(x), W - 2), min(int(y), H - 2)
+    fx, fy = x - x0, y - y0
+    return ((1 - fx) * (1 - fy) * img[:, y0, x0] + fx * (1 - fy) * img[:, y0, x0 + 1]
+            + (1 - fx) * fy * img[:, y0 + 1, x0] + fx * fy * img[:, y0 + 1, x0 + 1])  # fmt: skip
 
 
 def build(cfg, seed=0):
@@ -197,7 +208,7 @@ def test_nearest_centres_and_cell_means_match_brute_force(tiny):
     b = make_batch(1, seed=5)
     cfg = tiny.cfg
     with torch.no_grad():
-        img = torch.randn(1, cfg.n_points, tiny.image_encoder.out_dim, generator=g)
+        img = torch.randn(1, cfg.n_points, tiny.image_encoder.out_dim + 3 * cfg.point_rgb, generator=g)
         pts = (b.points - b.points.mean(1, keepdim=True)) / cfg.point_scale
         tokens, f, centre_idx, interp = tiny.local(pts, img)
         centres = pts[0, centre_idx[0]]
@@ -324,7 +335,9 @@ def test_initial_gaussians_follow_the_closed_form(tiny):
     assert torch.allclose(out.scales, torch.full_like(out.scales, cell * (lo + hi) / 2), atol=1e-6)
     assert torch.allclose(out.opacities, torch.full_like(out.opacities, cfg.init_opacity), atol=1e-6)
     assert torch.allclose(out.quats, torch.tensor([1.0, 0, 0, 0]).expand_as(out.quats))
-    assert torch.allclose(out.colors, torch.full_like(out.colors, 0.5))
+    b = make_batch(1)  # every Gaussian starts in the points' mean colour (bilinear at each point, by hand)
+    mean_rgb = torch.stack([bilinear_rgb(b.rgb[0], *b.uv[0, i].tolist()) for i in range(cfg.n_points)]).mean(0)
+    assert torch.allclose(out.colors[0], mean_rgb.expand_as(out.colors[0]), atol=1e-5)
     assert out.features.std() > 0  # small random feature rows: a cosine loss needs a direction
 
 
@@ -340,6 +353,40 @@ def test_gaussian_attributes_stay_bounded():
     assert (out.scales >= lo * c - 1e-6).all() and (out.scales <= hi * c + 1e-6).all()
     assert ((out.opacities >= 0) & (out.opacities <= 1)).all() and ((out.colors >= 0) & (out.colors <= 1)).all()
     assert torch.allclose(out.quats.norm(dim=-1), torch.ones(2, m.cfg.n_gaussians), atol=1e-5)
+
+
+def test_opacity_gain_matches_the_closed_form():
+    m = build(make_cfg(opacity_gain=4.0))
+    with torch.no_grad():
+        m.gaussians.out.bias[10] = 0.3  # the raw opacity row (offset 3, quaternion 4, scale 3, then opacity)
+        out = m(make_batch(1))
+    want = 1 / (1 + math.exp(-(4.0 * 0.3 + math.log(0.1 / 0.9))))
+    assert torch.allclose(out.opacities, torch.full_like(out.opacities, want), atol=1e-6)
+
+
+def test_point_rgb_is_the_bilinear_pixel_colour(tiny):
+    """With point_rgb the local embedding's input ends with each point's colour, bilinear between pixel centres
+    (computed here by hand); the image features are passed precomputed, so the colour is the only new input."""
+    b = make_batch(1, seed=2)
+    seen = {}
+    h = tiny.local.fuse.register_forward_hook(lambda mod, inp, out: seen.update(x=inp[0].detach()))
+    with torch.no_grad():
+        feats = tiny.image_encoder(b.rgb)
+        tiny(b, image_features=feats)
+    h.remove()
+    C = tiny.image_encoder.out_dim
+    for i in (0, 7, 500):
+        assert torch.allclose(seen["x"][0, i, C : C + 3], bilinear_rgb(b.rgb[0], *b.uv[0, i].tolist()), atol=1e-5)
+
+
+def test_scale_grad_keeps_the_value_and_scales_the_gradient():
+    x = torch.randn(5, 3, requires_grad=True)
+    w = torch.randn(5, 3)
+    for f in (1.0, 0.3, 0.0):
+        y = scale_grad(x, f)
+        assert torch.equal(y, x)
+        (g,) = torch.autograd.grad((y * w).sum() + x.sum(), x)  # a second, unscaled path through x
+        assert torch.allclose(g, f * w + 1)
 
 
 # --- ablations, gradients, frozen encoder ------------------------------------------------------------
