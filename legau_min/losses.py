@@ -4,10 +4,11 @@ In reading order:
 - `nocs_loss`: Smooth-L1 on NOCS, symmetry-aware (the best rotation about y has a closed form).
 - `rotation_loss`, `translation_loss`, `size_loss` (and `pose_losses`): L1 on 6D rotation, t and size.
 - `ssim`: a torch SSIM equal to scikit-image's Wang et al. (2004) settings; `rgb_losses`: L1 + (1 - SSIM).
-- `depth_loss`: masked L1 on rendered depth, canonical units.
+- `depth_loss`: masked L1 on rendered depth, canonical units; `silhouette_loss`: L1 of alpha against the mask.
 - `feature_loss`: 1 - cosine between rendered and target features on the ground-truth mask, and
   `features_geometry`, the one place where the feature loss's gradient policy is applied.
-- `LossWeights` and `total_loss`: the paper's weights and their weighted sum.
+- `LossWeights` and `total_loss`: the weights (the balanced ones training uses, and `LossWeights.paper()`)
+  and their weighted sum.
 
 The losses take tensors, not a model output object: the trainer (which also runs the splatter) calls them.
 References: NOCS (Wang et al. 2019) for the Smooth-L1 NOCS loss and its symmetry handling, Zhou et al. 2019
@@ -260,6 +261,25 @@ def depth_loss(render_depth: torch.Tensor, target_depth: torch.Tensor, mask: tor
     return _masked_mean((render_depth - target_depth).abs(), mask.bool())
 
 
+def silhouette_loss(render_alpha: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Balanced L1 between the rendered alpha and the ground-truth silhouette: a scalar.
+
+    render_alpha: (B, V, 1, h, w) accumulated opacity sum(w) in [0, 1]; mask: (B, V, 1, h, w) bool or {0, 1}.
+    The mean of (1 - alpha) over the silhouette's pixels plus the mean of alpha over the background's pixels,
+    halved: in [0, 1], and the object pulls alpha up as hard as the background pushes it down, however small
+    the object is in the view (a plain mean over the view is mostly background, and lowering every opacity
+    would lower it too).
+    Not in the paper (its RGB term sees the silhouette only through colour against a black background); added
+    because the field otherwise collapses: at initialisation every Gaussian is the same grey, most of the cube
+    is empty, and the RGB loss lowers every opacity until none is left (observed near step 65 of short runs;
+    once all opacities are ~0 the sigmoid has no gradient left and the feature loss sits at 1). LGM and
+    TriplaneGaussian supervise alpha against the mask too.
+    """
+    m = mask.to(render_alpha.dtype)
+    _check_images(render_alpha, m, "silhouette_loss")
+    return 0.5 * (_masked_mean(1.0 - render_alpha, m > 0) + _masked_mean(render_alpha, m <= 0))
+
+
 def feature_loss(
     render_feat: torch.Tensor, target_feat: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8
 ) -> torch.Tensor:
@@ -302,27 +322,52 @@ def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = False) ->
 
 @dataclass
 class LossWeights:
-    """Weights of the loss terms (paper section "Implementation Details"; GUIDE section 1) and two options.
+    """Weights of the loss terms and how the rendered ones reach the network. The defaults are what training uses;
+    `LossWeights.paper()` gives the paper's (section "Implementation Details"; GUIDE section 1).
 
     total = nocs L_nocs + pose (L_rot + L_trans + L_size) + rgb (L_rgb_l1 + ssim L_rgb_ssim)
-            + depth L_depth + feature L_feature.
+            + depth L_depth + feature L_feature + mask L_mask,
+    and the gradient of the rendered terms (rgb, depth, feature, mask) that reaches the shared trunk is multiplied
+    by `render_to_trunk` (the Gaussian decoder itself gets all of it; see model.scale_grad).
+
+    Why not the paper's plain sum: at this scale the weighted SSIM term was 86 % of the total loss and its gradient
+    in the shared trunk about 20 times that of rotation + NOCS (`bench-train --grad-shares`), so the trunk
+    learned to render and the pose of the objects with a front stalled (README, "Loss balance"). Lowering
+    the rgb weight alone also slows the decoder, whose parameters only the rendered terms train; a factor on
+    the trunk's share leaves the decoder's learning untouched (Adam normalises its step) and sets the trunk's
+    mixture directly. The factor was chosen from the measured trunk shares (bench-train --grad-shares) and short
+    runs compared on the val split (README). The depth weight is raised from 0.02 (at which nothing pulled the
+    Gaussians onto the surface) and the silhouette term is new (it stops the field's collapse).
     """
 
-    nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss
-    pose: float = 0.3  # lambda_pose, on L1 rotation (6D) + translation + size
-    rgb: float = 5.0  # lambda_a, on the photometric loss L1 + ssim (1 - SSIM)
-    ssim: float = 1.0  # lambda_ssim, inside the photometric loss, on (1 - SSIM)
-    depth: float = 0.02  # lambda_d, on the masked depth L1 (canonical units)
-    feature: float = 0.3  # lambda_f, on 1 - cosine of the features
+    nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
+    pose: float = 0.3  # lambda_pose, on L1 rotation (6D) + translation + size (paper)
+    rgb: float = 5.0  # lambda_a, on the photometric loss L1 + ssim (1 - SSIM) (paper)
+    ssim: float = 1.0  # lambda_ssim, inside the photometric loss, on (1 - SSIM) (paper)
+    depth: float = 1.0  # lambda_d, on the masked depth L1 (canonical units); the paper's 0.02 leaves shape unlearned
+    feature: float = 0.3  # lambda_f, on 1 - cosine of the features (paper)
+    mask: float = 5.0  # on the silhouette L1 of alpha (not in the paper: stops the field's collapse)
+    render_to_trunk: float = 0.01  # factor on the rendered terms' gradient in the shared trunk (1 = paper's sum)
     # --- options (not weights) ---
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
-    feature_grad_to_geometry: bool = (
-        True  # the feature loss reaches opacity/geometry (one splat; see features_geometry)
-    )
+    feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)
+
+    @classmethod
+    def paper(cls, **kw) -> LossWeights:
+        """The paper's weights and its plain sum: no silhouette term, depth 0.02, full rendered gradient in the trunk."""
+        return cls(**{**dict(depth=0.02, mask=0.0, render_to_trunk=1.0), **kw})
 
 
-LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature")
+RENDERED_TERMS = ("rgb_l1", "rgb_ssim", "depth", "feature", "mask")
+"""The terms computed from splatted Gaussians (the field's branch); the others are the NOCS and pose terms."""
+LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask")
 """The names `total_loss` accepts, as returned by the loss functions above."""
+
+
+def term_factors(w: LossWeights) -> dict[str, float]:
+    """{term: the factor it enters the total with}, for every name in LOSS_TERMS."""
+    return {"nocs": w.nocs, "rot": w.pose, "trans": w.pose, "size": w.pose, "rgb_l1": w.rgb,
+            "rgb_ssim": w.rgb * w.ssim, "depth": w.depth, "feature": w.feature, "mask": w.mask}  # fmt: skip
 
 
 def total_loss(
@@ -340,16 +385,7 @@ def total_loss(
         raise ValueError(f"unknown loss terms {unknown}; known terms: {LOSS_TERMS}")
     if not terms:
         raise ValueError("total_loss needs at least one term")
-    factor = {
-        "nocs": w.nocs,
-        "rot": w.pose,
-        "trans": w.pose,
-        "size": w.pose,
-        "rgb_l1": w.rgb,
-        "rgb_ssim": w.rgb * w.ssim,
-        "depth": w.depth,
-        "feature": w.feature,
-    }
+    factor = term_factors(w)
     total = None
     for name, value in terms.items():
         if not isinstance(value, torch.Tensor) or value.ndim != 0:

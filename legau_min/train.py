@@ -48,7 +48,18 @@ import torch
 
 from .data import SAMPLES_DIR, LegauDataset
 from .files import atomic_write, read_tagged
-from .losses import LossWeights, depth_loss, feature_loss, nocs_loss, rgb_losses, rotation_loss, total_loss
+from .losses import (
+    RENDERED_TERMS,
+    LossWeights,
+    depth_loss,
+    feature_loss,
+    nocs_loss,
+    rgb_losses,
+    rotation_loss,
+    silhouette_loss,
+    term_factors,
+    total_loss,
+)
 from .model import LEGAU, Config
 
 # --------------------------------------------------------------------------------------------------
@@ -68,9 +79,10 @@ class TrainConfig:
     batch_size: int = 16  # samples per step (every sample gets the NOCS and pose losses)
     lr: float = 1e-3  # peak AdamW learning rate (the paper's 2e-4 is for batch 64 and 200k steps)
     weight_decay: float = 0.01  # AdamW decoupled weight decay, on matrices only (not norms, biases, planes)
-    warmup: int = 100  # linear warm-up steps, then cosine decay to min_lr_ratio * lr at `steps`
+    warmup: int = 100  # linear warm-up steps (at most a tenth of `steps`), then cosine decay to min_lr_ratio * lr
     min_lr_ratio: float = 0.05  # final learning rate as a fraction of lr
-    grad_clip: float = 1.0  # clip the global gradient norm to this (0 = off)
+    grad_clip: float = 1.0  # clip the gradient norm to this (0 = off)
+    clip_per_branch: bool = True  # clip the Gaussian decoder's and the rest's gradients separately (False: globally)
     seed: int = 0  # model initialisation and every per-step random choice
     threads: int = 1  # torch intra-op threads (on a loaded 2-core machine 1 is often faster than 2)
     render_objects: int = 4  # samples of each batch whose Gaussians are splatted (0 = no rendered losses)
@@ -82,7 +94,7 @@ class TrainConfig:
     max_minutes: float = 0.0  # stop (and save) once training time exceeds this, a guard for a budget (0 = off)
     cache: bool = True  # write the feature caches beside the dataset (never for the shipped data_samples)
     progress: bool = True  # tqdm progress bar
-    weights: LossWeights = field(default_factory=LossWeights)  # loss weights (the paper's; features reach geometry)
+    weights: LossWeights = field(default_factory=LossWeights)  # loss weights and balance (paper's: LossWeights.paper())
     model: dict = field(default_factory=dict)  # overrides of the preset's Config fields, e.g. {"width": 96}
 
     def model_config(self, feature_dim: int | None = None) -> Config:
@@ -96,11 +108,21 @@ class TrainConfig:
         return PRESETS[self.config](**kw)
 
 
+def warmup_steps(tc: TrainConfig) -> int:
+    """The warm-up's length: `warmup`, but never more than a tenth of the run (and at least 1)."""
+    return max(1, min(tc.warmup, tc.steps // 10))
+
+
 def lr_at(step: int, tc: TrainConfig) -> float:
-    """Learning rate of step `step` (0-based): linear warm-up over `warmup` steps, then cosine to the floor."""
-    if step < tc.warmup:
-        return tc.lr * (step + 1) / tc.warmup
-    progress = min(1.0, (step - tc.warmup) / max(1, tc.steps - tc.warmup))
+    """Learning rate of step `step` (0-based): linear warm-up, then cosine to the floor.
+
+    The warm-up lasts `warmup` steps but never more than a tenth of the run: a 50-step run with the default 100
+    warm-up steps would otherwise end before reaching its learning rate (and its field before becoming opaque).
+    """
+    warmup = warmup_steps(tc)
+    if step < warmup:
+        return tc.lr * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, tc.steps - warmup))
     return tc.lr * (tc.min_lr_ratio + (1 - tc.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
 
 
@@ -109,7 +131,8 @@ def lr_at(step: int, tc: TrainConfig) -> float:
 # --------------------------------------------------------------------------------------------------
 
 CKPT_FORMAT = "legau_min.checkpoint"
-CKPT_VERSION = 1  # bump when the file layout changes: older files then fail to load with a clear message
+CKPT_VERSION = 2  # bump when the file layout or the model changes: older files then fail to load with a clear message
+# 2: Config.opacity_gain, point_rgb, colour_from_points (a version-1 file would load them as defaults that it was not trained with)
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"
 
 
@@ -302,9 +325,10 @@ def step_choices(step: int, tc: TrainConfig, n_samples: int, n_views: int) -> tu
     rng = np.random.default_rng([tc.seed, step])
     B = min(tc.batch_size, n_samples)
     idx = rng.choice(n_samples, B, replace=False)
-    S = min(tc.render_objects, B)
-    views = np.stack([rng.choice(n_views, min(tc.render_views, n_views), replace=False) for _ in range(S)])
-    return idx, views.reshape(S, -1)
+    S = max(0, min(tc.render_objects, B))
+    Vr = min(tc.render_views, n_views)
+    views = [rng.choice(n_views, Vr, replace=False) for _ in range(S)]
+    return idx, np.stack(views) if S else np.zeros((0, Vr), np.int64)
 
 
 def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels: str = "rgb+feat",
@@ -346,12 +370,15 @@ def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels:
     return res
 
 
-def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings: dict | None = None) -> dict:
+def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings: dict | None = None,
+               stats: dict | None = None) -> dict:  # fmt: skip
     """All loss terms of one batch: forward, the NOCS and pose losses on every sample, then the rendered
     losses on the first len(views) samples, from the views `views` (S, Vr). Returns {term: scalar}.
-    timings (optional): gets 'forward' and 'render' seconds added."""
+    timings (optional): gets 'forward' and 'render' seconds added. stats (optional): gets 'opaque_min', the
+    fewest Gaussians with opacity >= 0.5 in any sample of the batch (-1 without a field), to detect a collapse.
+    The rendered terms' gradient reaches the shared trunk scaled by `tc.weights.render_to_trunk`."""
     t0 = time.perf_counter()
-    out = model(b, image_features=feats)
+    out = model(b, image_features=feats, field_grad_scale=tc.weights.render_to_trunk)
     t1 = time.perf_counter()
     scale = b.scale[:, None]
     terms = {
@@ -360,6 +387,8 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         "trans": (out.translation / scale - b.t / scale).abs().mean(),  # canonical units (see module docstring)
         "size": (out.size / scale - b.size / scale).abs().mean(),
     }
+    if stats is not None:
+        stats["opaque_min"] = -1 if out.opacities is None else int((out.opacities.detach() >= 0.5).sum(1).min())
     S = len(views)
     if S and out.means is not None:
         rows = torch.arange(S)
@@ -372,6 +401,8 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         terms["depth"] = depth_loss(r["depth"], b.sup_depth[rows[:, None], v], mask)
         if "feat" in r:
             terms["feature"] = feature_loss(r["feat"], targets[:S][torch.arange(S)[:, None], v], mask)
+        if tc.weights.mask:
+            terms["mask"] = silhouette_loss(r["alpha"], mask)
     if timings is not None:
         timings["forward"] = timings.get("forward", 0.0) + t1 - t0
         timings["render"] = timings.get("render", 0.0) + time.perf_counter() - t1
@@ -389,20 +420,48 @@ def make_optimizer(model: LEGAU, tc: TrainConfig) -> torch.optim.AdamW:
     return torch.optim.AdamW(groups, lr=tc.lr, betas=(0.9, 0.99))
 
 
+FIELD_MODULES = ("gaussians",)
+"""Top-level modules trained only by the rendered terms: the Gaussian decoder (clipped on its own)."""
+SHARED_TRUNK = ("local", "text", "group_embed", "blocks", "norm")
+"""Top-level modules every loss reaches: `bench-train --grad-shares` measures each term's gradient there."""
+
+
+def _params_of(model: LEGAU, prefixes) -> list:
+    return [p for n, p in model.named_parameters() if p.requires_grad and n.split(".")[0] in prefixes]
+
+
+def clip_gradients(model: LEGAU, tc: TrainConfig) -> dict:
+    """Clip the gradients in place; returns the norms before clipping: {"all"} and, per branch, {"field"}.
+
+    With `clip_per_branch` the Gaussian decoder's gradient is clipped to `grad_clip` on its own and everything
+    else (trunk, heads, planes) on its own: a large rendered gradient in the decoder then no longer shrinks the
+    pose step (with one global norm, the first model's norm stayed above the clip on every step, so every
+    step was scaled down about 5 times).
+    """
+    clip = tc.grad_clip if tc.grad_clip > 0 else float("inf")
+    field_p = _params_of(model, FIELD_MODULES)
+    rest = [p for p in model.parameters() if p.requires_grad and all(p is not q for q in field_p)]
+    if not (tc.clip_per_branch and field_p):
+        return {"all": float(torch.nn.utils.clip_grad_norm_(rest + field_p, clip))}
+    n_rest = torch.nn.utils.clip_grad_norm_(rest, clip)
+    n_field = torch.nn.utils.clip_grad_norm_(field_p, clip)
+    return {"all": float(torch.sqrt(n_rest**2 + n_field**2)), "field": float(n_field)}
+
+
 def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings: dict | None = None) -> dict:
     """One optimiser step (step is 0-based); returns the float loss terms plus 'total', 'lr', 'grad_norm'."""
     t0 = time.perf_counter()
     idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
     b, feats, targets = data.batch(idx)
     t1 = time.perf_counter()
-    terms = loss_terms(model, b, feats, targets, views, tc, timings)
+    stats = {}
+    terms = loss_terms(model, b, feats, targets, views, tc, timings, stats)
     total, _ = total_loss(terms, tc.weights)
     t2 = time.perf_counter()
     opt.zero_grad(set_to_none=True)
     total.backward()
     t3 = time.perf_counter()
-    params = [p for g in opt.param_groups for p in g["params"]]
-    gn = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip if tc.grad_clip > 0 else float("inf"))
+    gn = clip_gradients(model, tc)
     lr = lr_at(step, tc)
     for g in opt.param_groups:
         g["lr"] = lr
@@ -412,13 +471,18 @@ def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings:
         for k, v in (("data", t1 - t0), ("losses", t2 - t1), ("backward", t3 - t2), ("optimizer", t4 - t3)):
             timings[k] = timings.get(k, 0.0) + v
     res = {k: float(v.detach()) for k, v in terms.items()}
-    res.update(total=float(total.detach()), lr=lr, grad_norm=float(gn))
+    res.update(total=float(total.detach()), lr=lr, grad_norm=gn["all"], opaque_min=stats["opaque_min"])
+    if "field" in gn:
+        res["grad_norm_field"] = gn["field"]
     return res
 
 
 # --------------------------------------------------------------------------------------------------
 # 5. train
 # --------------------------------------------------------------------------------------------------
+
+
+_NOT_SHOWN = ("lr", "grad_norm", "grad_norm_field")  # log fields the progress bar leaves out
 
 
 def val_score(m: dict) -> float:
@@ -574,7 +638,7 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
             save(best, step)
         return m
 
-    step, interrupted, m = start, False, None
+    step, interrupted, m, warned_at, ever_opaque = start, False, None, [], False
     bar = tqdm(total=tc.steps, initial=start, disable=not tc.progress, dynamic_ncols=True, file=sys.stdout)
     t_prev = time.perf_counter()
     with _Interrupt():
@@ -587,10 +651,18 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
                 t_prev = now
                 if step % tc.log_every == 0 or step == tc.steps:
                     _append_jsonl(log_path, {"kind": "train", "step": step, "elapsed_s": round(elapsed, 2), **res})
-                    bar.set_postfix(
-                        {k: f"{v:.3g}" for k, v in res.items() if k not in ("lr", "grad_norm")}, refresh=False
-                    )
+                    bar.set_postfix({k: f"{v:.3g}" for k, v in res.items() if k not in _NOT_SHOWN}, refresh=False)
                 bar.update(1)
+                ever_opaque = ever_opaque or res["opaque_min"] > 0
+                # the field starts transparent (opacity 0.1): an empty field is a collapse once it had opaque
+                # Gaussians, or when none has appeared 50 steps after the warm-up
+                collapsed = res["opaque_min"] == 0 and (ever_opaque or step >= warmup_steps(tc) + 50)
+                if collapsed and (not warned_at or step - warned_at[-1] >= 100):
+                    warned_at.append(step)
+                    msg = (f"warning: step {step}: a sample of the batch has no Gaussian with opacity >= 0.5: the field "
+                           "is collapsing (check LossWeights.mask and the learning rate)")  # fmt: skip
+                    log(msg)
+                    _append_jsonl(log_path, {"kind": "warning", "step": step, "message": msg})
                 if callback is not None:
                     callback(step, res)
                 if tc.max_minutes and elapsed > 60 * tc.max_minutes and step < tc.steps:
@@ -615,9 +687,15 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
 
 
 def export_model(src, dst) -> None:
-    """Copy a checkpoint without its optimiser state (what ships as data_samples/legau_small.pt)."""
+    """Copy a checkpoint without its optimiser state (what ships as data_samples/legau_small.pt).
+
+    The run's training history (the records of log.jsonl beside `src`, up to the checkpoint's step) travels
+    with it as the key "train_log", so a shipped model's curves can be redrawn without its run folder.
+    """
     blob = read_checkpoint(src)
     blob["optimizer"] = None
+    log = [r for r in read_log(Path(src).parent / "log.jsonl") if r.get("step", 0) <= blob["step"]]
+    blob["train_log"] = log
     path = Path(dst)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as f:
@@ -638,16 +716,32 @@ def _add_train_args(ap, d: TrainConfig):
                     help="samples per batch splatted for the rendered losses (default %(default)s)")  # fmt: skip
     ap.add_argument("--render-views", type=int, default=d.render_views, help="views per splatted sample")
     ap.add_argument("--model", default="{}", help="JSON overrides of the preset, e.g. '{\"width\": 96}'")
+    ap.add_argument("--paper-weights", action="store_true",
+                    help="the paper's loss weights and plain sum (LossWeights.paper()) with one global clip")  # fmt: skip
+    ap.add_argument("--weights", default="{}", help="JSON overrides of LossWeights, e.g. '{\"render_to_trunk\": 0.1}'")
+
+
+def _json_arg(text: str, flag: str, what: str) -> dict:
+    try:
+        d = json.loads(text)
+    except json.JSONDecodeError as e:
+        raise SystemExit(f"{flag} must be a JSON object of {what} fields, got {text!r}: {e}") from e
+    if not isinstance(d, dict):
+        raise SystemExit(f"{flag} must be a JSON object of {what} fields, got {text!r}")
+    return d
 
 
 def _tc_from_args(a, **kw) -> TrainConfig:
-    try:
-        overrides = json.loads(a.model)
-    except json.JSONDecodeError as e:
-        raise SystemExit(f"--model must be a JSON object of Config fields, got {a.model!r}: {e}") from e
+    overrides = _json_arg(a.model, "--model", "Config")
+    w = _json_arg(a.weights, "--weights", "LossWeights")
+    known = {f.name for f in fields(LossWeights)}
+    if set(w) - known:
+        raise SystemExit(f"--weights: unknown LossWeights fields {sorted(set(w) - known)}; known: {sorted(known)}")
+    weights = LossWeights.paper(**w) if a.paper_weights else LossWeights(**w)
     return TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
                        lr=a.lr, warmup=a.warmup, seed=a.seed, threads=a.threads, render_objects=a.render_objects,
-                       render_views=a.render_views, model=overrides, **kw)  # fmt: skip
+                       render_views=a.render_views, model=overrides, weights=weights,
+                       clip_per_branch=not a.paper_weights, **kw)  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -682,12 +776,75 @@ def main(argv=None) -> int:
 # --------------------------------------------------------------------------------------------------
 
 
+def grad_shares(model: LEGAU, data: TrainData, tc: TrainConfig, steps=range(5)) -> dict:
+    """Each loss term's share of the weighted loss and of the gradient norm in the shared trunk, over `steps`.
+
+    For each step's batch (the training batches of those steps), every weighted term w_i L_i is differentiated
+    on its own with respect to the shared trunk's parameters (SHARED_TRUNK: local embedding, text, group
+    embedding, blocks, final norm), with the trainer's `render_to_trunk` factor in the graph, so the numbers are
+    what that trunk receives. Returns {"loss": {term: mean weighted value}, "grad": {term: mean trunk gradient
+    norm}, "grad_pose", "grad_render" (the norms of the summed NOCS + pose and rendered gradients),
+    "grad_total" (trunk norm of the total), "clip_scale" (mean min(1, grad_clip / global norm) the clipping
+    applies to the trunk)}.
+    """
+    trunk = _params_of(model, SHARED_TRUNK)
+    factors = term_factors(tc.weights)
+    acc: dict = {"loss": {}, "grad": {}, "grad_pose": [], "grad_render": [], "grad_total": [], "clip_scale": []}
+
+    def norm(loss):
+        g = torch.autograd.grad(loss, trunk, retain_graph=True, allow_unused=True)
+        return g, float(torch.sqrt(sum((x.double() ** 2).sum() for x in g if x is not None)))
+
+    for step in steps:
+        idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
+        b, feats, targets = data.batch(idx)
+        terms = loss_terms(model, b, feats, targets, views, tc)
+        pose = sum(factors[k] * v for k, v in terms.items() if k not in RENDERED_TERMS)
+        render = [factors[k] * v for k, v in terms.items() if k in RENDERED_TERMS]
+        for k, v in terms.items():
+            acc["loss"].setdefault(k, []).append(float(factors[k] * v.detach()))
+            acc["grad"].setdefault(k, []).append(norm(factors[k] * v)[1])
+        acc["grad_pose"].append(norm(pose)[1])
+        acc["grad_render"].append(norm(sum(render))[1] if render else 0.0)
+        total, _ = total_loss(terms, tc.weights)
+        acc["grad_total"].append(norm(total)[1])
+        model.zero_grad(set_to_none=True)
+        total.backward()
+        gn = clip_gradients(model, tc)  # only to read the norms; nothing steps
+        rest = math.sqrt(max(gn["all"] ** 2 - gn.get("field", 0.0) ** 2, 0.0)) if tc.clip_per_branch else gn["all"]
+        acc["clip_scale"].append(min(1.0, tc.grad_clip / rest) if tc.grad_clip > 0 else 1.0)
+        model.zero_grad(set_to_none=True)
+    mean = lambda v: float(np.mean(v))  # noqa: E731
+    return {"loss": {k: mean(v) for k, v in acc["loss"].items()}, "grad": {k: mean(v) for k, v in acc["grad"].items()},
+            **{k: mean(acc[k]) for k in ("grad_pose", "grad_render", "grad_total", "clip_scale")}}  # fmt: skip
+
+
+def format_grad_shares(r: dict) -> str:
+    """The table `bench-train --grad-shares` prints: per term its weighted loss and trunk-gradient norm, with shares."""
+    lt, gt = sum(r["loss"].values()), sum(r["grad"].values())
+    lines = [f"{'term':<10}{'weighted loss':>14}{'share':>8}{'trunk grad norm':>17}{'share':>8}"]
+    for k in r["loss"]:
+        lines.append(f"{k:<10}{r['loss'][k]:>14.4f}{100 * r['loss'][k] / lt:>7.1f}%{r['grad'][k]:>17.4f}"
+                     f"{100 * r['grad'][k] / gt:>7.1f}%")  # fmt: skip
+    lines.append(f"{'total':<10}{lt:>14.4f}{'':>8}{r['grad_total']:>17.4f}")
+    ratio = r["grad_render"] / max(r["grad_pose"], 1e-12)
+    lines.append(f"trunk gradient norm: NOCS + pose terms {r['grad_pose']:.4f}, rendered terms {r['grad_render']:.4f} "
+                 f"(ratio {ratio:.2f}); the clipping scales the trunk's step by {r['clip_scale']:.3f} on average")  # fmt: skip
+    trunk = ", ".join(SHARED_TRUNK)
+    lines.append(f"(shares of the gradient: each term's norm over the sum of the terms' norms; the trunk: {trunk})")
+    return "\n".join(lines)
+
+
 def bench_main(argv=None) -> int:
-    """`python -m legau_min bench-train`: median time of a whole training step and its phases."""
+    """`python -m legau_min bench-train`: median time of a whole training step and its phases, or (--grad-shares)
+    each loss term's share of the loss and of the gradient in the shared trunk."""
     d = TrainConfig()
     ap = argparse.ArgumentParser(prog="python -m legau_min bench-train", description=bench_main.__doc__)
     _add_train_args(ap, d)
     ap.add_argument("--repeats", type=int, default=7, help="timed steps (after 2 warm-up steps)")
+    ap.add_argument("--grad-shares", action="store_true",
+                    help="print each term's share of the loss and of the trunk's gradient norm (over --repeats batches)")  # fmt: skip
+    ap.add_argument("--checkpoint", default=None, help="start from this model's weights (e.g. the shipped one)")
     a = ap.parse_args(argv)
     from .encoder import load_feature_pca, load_image_encoder
 
@@ -696,12 +853,20 @@ def bench_main(argv=None) -> int:
     encoder, pca = load_image_encoder(tc.encoder), load_feature_pca(tc.encoder)
     data = TrainData(tc.data, "train", encoder, pca, cache=False)
     torch.manual_seed(tc.seed)
-    model = LEGAU(tc.model_config(feature_dim=pca.out_dim), image_encoder=encoder).train()
+    if a.checkpoint:
+        model = load_checkpoint(a.checkpoint)[0].train()
+    else:
+        model = LEGAU(tc.model_config(feature_dim=pca.out_dim), image_encoder=encoder).train()
     opt = make_optimizer(model, tc)
+    what = "the paper's loss weights, one global clip" if a.paper_weights else "the training loss balance"
     print(f"bench-train: preset {tc.config}, batch {tc.batch_size}, {tc.render_objects} samples x "
           f"{tc.render_views} views splatted at {data.targets.shape[-1]} px, K = {model.cfg.n_gaussians} Gaussians, "
           f"{model.num_params() / 1e6:.3f} M parameters, torch threads {tc.threads}, "
-          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores")  # fmt: skip
+          f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {what}"
+          + (f"; weights of {a.checkpoint}" if a.checkpoint else "; fresh initialisation"))  # fmt: skip
+    if a.grad_shares:
+        print(format_grad_shares(grad_shares(model, data, tc, range(a.repeats))))
+        return 0
     totals, phases = [], []
     for i in range(a.repeats + 2):
         t = {}

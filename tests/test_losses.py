@@ -280,9 +280,32 @@ def test_features_geometry_detaches_by_default():
 # --- the total -------------------------------------------------------------------------------------
 
 
-def test_loss_weights_are_the_papers():
-    w = L.LossWeights()
-    assert (w.nocs, w.pose, w.rgb, w.ssim, w.depth, w.feature) == (2.0, 0.3, 5.0, 1.0, 0.02, 0.3)
+def test_loss_weights_paper_and_training_defaults():
+    p = L.LossWeights.paper()
+    assert (p.nocs, p.pose, p.rgb, p.ssim, p.depth, p.feature) == (2.0, 0.3, 5.0, 1.0, 0.02, 0.3)
+    assert p.mask == 0.0 and p.render_to_trunk == 1.0  # the paper's plain sum, no silhouette term
+    w = L.LossWeights()  # what training uses: the paper's weights, a silhouette term, a raised depth weight and
+    assert (w.nocs, w.pose, w.rgb, w.ssim, w.feature) == (p.nocs, p.pose, p.rgb, p.ssim, p.feature)
+    assert w.mask > 0 and w.depth > p.depth and 0 < w.render_to_trunk < 1  # a reduced rendered share in the trunk
+    assert L.LossWeights.paper(depth=0.5).depth == 0.5
+
+
+def test_silhouette_loss_hand_balanced():
+    alpha = torch.zeros(1, 1, 1, 2, 4)
+    alpha[..., 0, :] = torch.tensor([1.0, 0.5, 0.2, 0.0])
+    alpha[..., 1, :] = torch.tensor([0.3, 0.0, 0.0, 0.1])
+    mask = torch.zeros(1, 1, 1, 2, 4, dtype=torch.bool)
+    mask[..., 0, :2] = True  # 2 object pixels with alpha 1.0, 0.5; 6 background pixels with 0.2, 0, .3, 0, 0, .1
+    want = 0.5 * ((0.0 + 0.5) / 2 + (0.2 + 0.0 + 0.3 + 0.0 + 0.0 + 0.1) / 6)
+    assert float(L.silhouette_loss(alpha, mask)) == pytest.approx(want)
+    assert float(L.silhouette_loss(mask.float(), mask)) == 0.0
+    assert float(L.silhouette_loss(1 - mask.float(), mask)) == pytest.approx(1.0)
+    # the object counts as much as the background however small it is: one pixel of 8 fully missed costs 0.5
+    one = torch.zeros_like(mask)
+    one[..., 0, 0] = True
+    assert float(L.silhouette_loss(torch.zeros_like(alpha), one)) == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="silhouette_loss"):
+        L.silhouette_loss(alpha[0], mask[0])
 
 
 def test_total_loss_hand_sum_and_errors():
@@ -295,11 +318,12 @@ def test_total_loss_hand_sum_and_errors():
         "rgb_ssim": 0.6,
         "depth": 0.7,
         "feature": 0.8,
+        "mask": 0.9,
     }
     terms = {k: torch.tensor(v, requires_grad=True) for k, v in vals.items()}
-    w = L.LossWeights(ssim=0.5)
+    w = L.LossWeights(ssim=0.5, depth=0.02, mask=1.5)
     total, back = L.total_loss(terms, w)
-    want = 2.0 * 0.1 + 0.3 * (0.2 + 0.3 + 0.4) + 5.0 * (0.5 + 0.5 * 0.6) + 0.02 * 0.7 + 0.3 * 0.8
+    want = 2.0 * 0.1 + 0.3 * (0.2 + 0.3 + 0.4) + 5.0 * (0.5 + 0.5 * 0.6) + 0.02 * 0.7 + 0.3 * 0.8 + 1.5 * 0.9
     assert float(total.detach()) == pytest.approx(want, rel=1e-6)
     assert back is terms
     total.backward()

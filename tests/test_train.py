@@ -13,16 +13,22 @@ import torch
 
 from legau_min.data import SAMPLES_DIR
 from legau_min.encoder import feature_targets, load_feature_pca, load_image_encoder
+from legau_min.losses import LossWeights
 from legau_min.model import LEGAU, Config
 from legau_min.splat import rasterize
 from legau_min.train import (
     CKPT_VERSION,
+    SHARED_TRUNK,
     TrainConfig,
     TrainData,
+    clip_gradients,
+    export_model,
+    grad_shares,
     load_checkpoint,
     loss_terms,
     lr_at,
     read_checkpoint,
+    read_log,
     render_gaussians,
     save_checkpoint,
     step_choices,
@@ -59,6 +65,8 @@ def test_lr_schedule_closed_form():
     for s in (20, 35, 80):
         p = (s - 10) / 100
         assert lr_at(s, tc) == pytest.approx(1e-3 * (0.1 + 0.9 * 0.5 * (1 + math.cos(math.pi * p))))
+    short = TrainConfig(lr=1e-3, warmup=100, steps=50)  # the warm-up never takes more than a tenth of the run
+    assert lr_at(0, short) == pytest.approx(2e-4) and lr_at(4, short) == pytest.approx(1e-3)
 
 
 def test_step_choices_are_seeded_and_distinct():
@@ -113,7 +121,7 @@ def test_loss_terms_all_present_finite_and_reach_the_field(tmp_path, enc, data):
     idx, views = step_choices(0, tc, len(data), 8)
     b, feats, targets = data.batch(idx)
     terms = loss_terms(model, b, feats, targets, views, tc)
-    assert set(terms) == {"nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature"}
+    assert set(terms) == {"nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask"}
     assert all(torch.isfinite(v) for v in terms.values())
     # the rendered terms alone must move the Gaussian decoder and the planes (the field)
     (terms["rgb_l1"] + terms["depth"]).backward()
@@ -193,3 +201,111 @@ def test_checkpoint_round_trip_and_errors(tmp_path, enc):
         load_checkpoint(tmp_path / "future.pt")
     with pytest.raises(FileNotFoundError, match="train one"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+def test_no_rendered_losses_with_render_objects_0(tmp_path, enc, data):
+    tc = tiny_tc(tmp_path, render_objects=0, steps=2)
+    idx, views = step_choices(0, tc, len(data), 8)
+    assert len(idx) == 3 and views.shape == (0, 2)
+    r = train(tc, data=data, log=lambda *_: None)
+    assert r["step"] == 2
+    rec = [x for x in read_log(tmp_path / "log.jsonl") if x["kind"] == "train"]
+    assert {"nocs", "rot"} <= set(rec[-1]) and "rgb_l1" not in rec[-1]
+
+
+def _trunk_grads(model, loss):
+    trunk = [p for n, p in model.named_parameters() if p.requires_grad and n.split(".")[0] in SHARED_TRUNK]
+    return torch.autograd.grad(loss, trunk, retain_graph=True, allow_unused=True)
+
+
+def test_render_to_trunk_scales_only_the_trunks_share(tmp_path, enc, data):
+    """The rendered terms' trunk gradient at render_to_trunk = 0.25 is 0.25 x the plain one; the decoder's and the
+    pose terms' gradients are unchanged (two independent forward passes, compared entry by entry)."""
+    torch.manual_seed(0)
+    model = LEGAU(Config.tiny(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    with torch.no_grad():  # a decoder away from its zero initialisation, so rendered gradients reach the trunk
+        model.gaussians.out.weight.normal_(std=0.05)
+    idx, views = step_choices(0, tiny_tc(tmp_path), len(data), 8)
+    b, feats, targets = data.batch(idx)
+    res = {}
+    for g in (1.0, 0.25):
+        tc = tiny_tc(tmp_path, weights=LossWeights(render_to_trunk=g))
+        t = loss_terms(model, b, feats, targets, views, tc)
+        render = t["rgb_l1"] + t["rgb_ssim"] + t["depth"] + t["feature"] + t["mask"]
+        dec = torch.autograd.grad(render, list(model.gaussians.parameters()), retain_graph=True)
+        pose = _trunk_grads(model, t["nocs"] + t["rot"])
+        res[g] = (_trunk_grads(model, render), dec, pose, float(t["rgb_l1"].detach()))
+    assert res[1.0][3] == res[0.25][3]  # the forward value does not change
+    n_checked = 0
+    for a, q in zip(res[1.0][0], res[0.25][0]):
+        if a is not None and a.abs().max() > 0:
+            torch.testing.assert_close(q, 0.25 * a, rtol=1e-4, atol=1e-9)
+            n_checked += 1
+    assert n_checked > 5
+    for a, q in zip(res[1.0][1], res[0.25][1]):
+        torch.testing.assert_close(q, a, rtol=1e-5, atol=1e-9)
+    for a, q in zip(res[1.0][2], res[0.25][2]):
+        if a is not None:
+            torch.testing.assert_close(q, a, rtol=1e-5, atol=1e-9)
+
+
+def test_clip_per_branch_equals_separate_norms(tmp_path, enc):
+    torch.manual_seed(0)
+    model = LEGAU(Config.tiny(feature_dim=enc[1].out_dim), image_encoder=enc[0])
+    for p in model.parameters():
+        if p.requires_grad:
+            p.grad = torch.randn_like(p)
+    field = [p.grad.clone() for p in model.gaussians.parameters()]
+    rest = [p.grad.clone() for n, p in model.named_parameters() if p.requires_grad and not n.startswith("gaussians.")]
+    nf = float(torch.sqrt(sum((g**2).sum() for g in field)))
+    nr = float(torch.sqrt(sum((g**2).sum() for g in rest)))
+    gn = clip_gradients(model, TrainConfig(grad_clip=1.0, clip_per_branch=True))
+    assert gn["field"] == pytest.approx(nf, rel=1e-5) and gn["all"] == pytest.approx(math.hypot(nf, nr), rel=1e-5)
+    for g0, p in zip(field, model.gaussians.parameters()):
+        torch.testing.assert_close(p.grad, g0 / nf, rtol=1e-5, atol=1e-8)  # each branch now has norm 1
+    r = [p.grad for n, p in model.named_parameters() if p.requires_grad and not n.startswith("gaussians.")]
+    assert float(torch.sqrt(sum((g**2).sum() for g in r))) == pytest.approx(1.0, rel=1e-5)
+
+
+def test_grad_shares_equal_per_term_backward(tmp_path, enc, data):
+    """bench-train --grad-shares: each term's trunk gradient norm equals a separate forward + backward of it."""
+    torch.manual_seed(0)
+    model = LEGAU(Config.tiny(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    with torch.no_grad():
+        model.gaussians.out.weight.normal_(std=0.05)
+    tc = tiny_tc(tmp_path, weights=LossWeights(render_to_trunk=0.5))
+    r = grad_shares(model, data, tc, steps=[0])
+    idx, views = step_choices(0, tc, len(data), 8)
+    b, feats, targets = data.batch(idx)
+    for name, factor in (("nocs", 2.0), ("rgb_ssim", 5.0), ("feature", 0.3)):
+        t = loss_terms(model, b, feats, targets, views, tc)
+        g = _trunk_grads(model, factor * t[name])
+        want = float(torch.sqrt(sum((x.double() ** 2).sum() for x in g if x is not None)))
+        assert r["grad"][name] == pytest.approx(want, rel=1e-6)
+        assert r["loss"][name] == pytest.approx(factor * float(t[name]), rel=1e-6)
+    assert all(p.grad is None for p in model.parameters())  # it measures; it leaves no gradient behind
+
+
+def test_export_embeds_the_training_log(tmp_path, data):
+    r = train(tiny_tc(tmp_path / "run", steps=3), data=data, log=lambda *_: None)
+    export_model(r["last"], tmp_path / "m.pt")
+    blob = read_checkpoint(tmp_path / "m.pt")
+    assert blob["optimizer"] is None
+    assert blob["train_log"] == read_log(tmp_path / "run" / "log.jsonl")
+    assert [x["step"] for x in blob["train_log"] if x["kind"] == "train"] == [1, 2, 3]
+
+
+def test_field_never_collapses_in_a_short_tiny_run(tmp_path, data):
+    """About 150 steps of `tiny` at the defaults: every held-out sample keeps Gaussians with opacity >= 0.5 (what
+    evaluate counts as the surface), the log never warns of a collapse, and the feature loss falls below its start."""
+    warnings = []
+    tc = tiny_tc(tmp_path, steps=150, batch_size=8, warmup=100, render_objects=4, log_every=10)
+    r = train(tc, data=data, log=lambda m: warnings.append(m) if "collapsing" in m else None)
+    feat = [x["feature"] for x in read_log(tmp_path / "log.jsonl") if x["kind"] == "train"]
+    assert feat[-1] < feat[0] - 0.1
+    assert not warnings
+    val = TrainData(SAMPLES_DIR, "val", load_image_encoder(), load_feature_pca(), cache=False)
+    b, feats, _ = val.batch(np.arange(len(val)))
+    with torch.no_grad():
+        opaque = (r["model"].eval()(b, image_features=feats).opacities >= 0.5).sum(1)
+    assert int(opaque.min()) > 0, opaque.tolist()
