@@ -1,7 +1,9 @@
-"""Command line: `python -m legau_min COMMAND [options]`; `python -m legau_min COMMAND --help` for each.
+"""Command line: `python -m legau_min [--debug] COMMAND [options]`; `python -m legau_min COMMAND --help` for each.
 
 Each command lives in the module that owns it; this file only dispatches (imports are lazy, so
-`--help` of one command does not pay for torch start-up of another).
+`--help` of one command does not pay for torch start-up of another). A user error (errors.UserError: a bad
+option, a missing or damaged file) prints one line, `error: ...`, and exits with status 2; `--debug` before the
+command shows its traceback instead. Programming errors keep their traceback.
 """
 
 from __future__ import annotations
@@ -24,23 +26,40 @@ COMMANDS = {
     "train": ("legau_min.train", "main", "train LEGAU (AdamW, cosine, checkpoints, validation, --resume)"),
     "bench-train": ("legau_min.train", "bench_main", "time a whole training step and its phases"),
     "eval": ("legau_min.evaluate", "main", "pose and shape metrics of a checkpoint on held-out data"),
-    "predict": ("legau_min.predict", "main", "pose, size, NOCS and Gaussians for one RGB-D crop"),
+    "export-nocs": (
+        "legau_min.nocs_format",
+        "export_main",
+        "write frames in the NOCS layout (color/depth/mask/coord/meta)",
+    ),
+    "predict": ("legau_min.predict", "main", "pose, size, NOCS and Gaussians for one RGB-D crop or a full frame"),
 }
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
+    debug = bool(argv) and argv[0] == "--debug"
+    if debug:
+        argv = argv[1:]
     if not argv or argv[0] in ("-h", "--help", "help"):
-        print("usage: python -m legau_min COMMAND [options]\n\ncommands:")
+        print("usage: python -m legau_min [--debug] COMMAND [options]\n\ncommands:")
         for name, (_, _, doc) in COMMANDS.items():
             print(f"  {name:<14} {doc}")
+        print("\n--debug: show the traceback of a user error (otherwise one line, `error: ...`, exit status 2)")
         return 0
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
-        print(f"unknown command {name!r}; known commands: {', '.join(COMMANDS)}", file=sys.stderr)
+        print(f"error: unknown command {name!r}; known commands: {', '.join(COMMANDS)}", file=sys.stderr)
         return 2
+    from .errors import UserError
+
     module, func, _ = COMMANDS[name]
-    result = getattr(importlib.import_module(module), func)(rest)
+    try:
+        result = getattr(importlib.import_module(module), func)(rest)
+    except UserError as e:
+        if debug:
+            raise
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     return int(result or 0)
 
 

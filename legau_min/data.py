@@ -36,7 +36,7 @@ selection) 1,000,000 + i, and the optional test/ (held out, scored once at the e
 
 from __future__ import annotations
 
-import argparse
+import errno
 import json
 import os
 import shutil
@@ -48,6 +48,7 @@ import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES, HELD_OUT_SEED_OFFSET, category_id, get_category, sample_symmetry
+from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError
 from .geometry import crop_intrinsics, intrinsics, look_at, random_rotation, rot_x, rot_y, rot_z
 from .render import render_mesh
 
@@ -402,37 +403,63 @@ def _sample_surface(mesh, n: int, rng) -> np.ndarray:
     return tri[f, 0] + a[:, None] * (tri[f, 1] - tri[f, 0]) + b[:, None] * (tri[f, 2] - tri[f, 0])
 
 
+def split_bytes(n_samples: int, n_instances: int, cfg: DataConfig) -> int:
+    """Bytes a split takes on disk: the sample arrays exactly (plus headers), the instances file at most."""
+    S, N, V, r = cfg.crop, cfg.n_points, cfg.sup_views, cfg.sup_res
+    per_sample = sum(int(np.prod(shape(S, N), dtype=np.int64)) * np.dtype(dt).itemsize
+                     for shape, dt in SAMPLE_FIELDS.values())  # fmt: skip
+    per_instance = V * r * r * (3 + 4 + 1) + V * (16 + 9) * 4 + N_SURFACE * 3 * 4 + 64  # rgb, depth, mask, cameras
+    return n_samples * per_sample + n_instances * per_instance + 128 * (len(SAMPLE_FIELDS) + 4)
+
+
+def check_free_space(folder: Path, need: int, what: str) -> None:
+    """UserError unless the file system of `folder` (or its nearest existing parent) has `need` bytes free (+5 %)."""
+    p = Path(folder).resolve()
+    while not p.exists():
+        p = p.parent
+    free = shutil.disk_usage(p).free
+    if free < need * 1.05 + (1 << 20):
+        raise UserError(f"{what} needs about {need / 1e6:.1f} MB but only {free / 1e6:.1f} MB are free on the disk of "
+                        f"{p}; free some space or choose another --out")  # fmt: skip
+
+
 def _write_split(out: Path, categories, n_instances, split, samples_per_instance, cfg, seed, progress):
-    """Generate split `split` (a SPLITS name) into folder `out` (which must not exist); returns the sample count."""
+    """Generate split `split` (a SPLITS name) into folder `out` (which must not exist); returns the sample count.
+
+    Each field's .npy is written with ordinary sequential writes after its header (not through a memory map: a
+    full disk then raises OSError(ENOSPC) at the write, where a memory map dies of SIGBUS with no message).
+    """
     from tqdm.auto import tqdm
 
     out.mkdir(parents=True)
     n_total = len(categories) * n_instances * samples_per_instance
     S, N = cfg.crop, cfg.n_points
-    arrays = {
-        k: np.lib.format.open_memmap(out / f"{k}.npy", mode="w+", dtype=dt, shape=(n_total, *shape(S, N)))
-        for k, (shape, dt) in SAMPLE_FIELDS.items()
-    }
-    insts = []
-    split_code = SPLITS[split][1]
-    bar = tqdm(total=n_total, desc=out.name, unit="sample", disable=not progress)
-    i = 0
-    for cat in categories:
-        for j in range(n_instances):
-            s = instance_seed(j, split)
-            mesh, inst = make_instance(cat, s, cfg)
-            for k in range(samples_per_instance):
-                rng = np.random.default_rng([seed, split_code, category_id(cat), s, k])
-                rec = make_sample(mesh, cat, rng, cfg)
-                for name, arr in arrays.items():
-                    arr[i] = len(insts) if name == "instance" else rec[name]
-                i += 1
-                bar.update(1)
-            insts.append(inst)
-    bar.close()
-    for arr in arrays.values():
-        arr.flush()
-    del arrays
+    files = {}
+    try:
+        for k, (shape, dt) in SAMPLE_FIELDS.items():
+            files[k] = f = open(out / f"{k}.npy", "wb")  # noqa: SIM115 (closed in the finally below)
+            header = {"descr": np.lib.format.dtype_to_descr(np.dtype(dt)), "fortran_order": False,
+                      "shape": (n_total, *shape(S, N))}  # fmt: skip
+            np.lib.format.write_array_header_1_0(f, header)  # the header np.save and open_memmap write
+        insts = []
+        split_code = SPLITS[split][1]
+        bar = tqdm(total=n_total, desc=out.name, unit="sample", disable=not progress)
+        for cat in categories:
+            for j in range(n_instances):
+                s = instance_seed(j, split)
+                mesh, inst = make_instance(cat, s, cfg)
+                for k in range(samples_per_instance):
+                    rng = np.random.default_rng([seed, split_code, category_id(cat), s, k])
+                    rec = make_sample(mesh, cat, rng, cfg)
+                    for name, f in files.items():
+                        value = len(insts) if name == "instance" else rec[name]
+                        f.write(np.ascontiguousarray(value, dtype=SAMPLE_FIELDS[name][1]).tobytes())
+                    bar.update(1)
+                insts.append(inst)
+        bar.close()
+    finally:
+        for f in files.values():
+            f.close()
     np.savez(out / "instances.npz", **{k: np.stack([d[k] for d in insts]) for k in insts[0]})
     meta = {
         "format_version": FORMAT_VERSION,
@@ -468,7 +495,9 @@ def make_dataset(
 
     Everything is seeded: the same arguments give the same bytes, and train/ and val/ do not depend on the test
     arguments. val_/test_samples_per_instance default to samples_per_instance. The folder appears only once
-    complete (it is written under a temporary name, then renamed).
+    complete (it is written under a temporary name, then renamed). The free disk space is checked first
+    (errors.UserError naming the need); if the disk fills anyway, the partial folder is removed and a UserError
+    says so.
     """
     cfg = cfg or DataConfig()
     categories = list(categories or CATEGORY_NAMES)
@@ -482,14 +511,20 @@ def make_dataset(
         ("val_instances_per_category", n_val, 0), ("val_samples_per_instance", s_val, 1),
         ("test_instances_per_category", test_instances_per_category, 0), ("test_samples_per_instance", s_test, 1),
     ]  # fmt: skip
+    counts.append(("seed", seed, 0))  # numpy's seeds are >= 0
     for name, v, least in counts:
         if not isinstance(v, (int, np.integer)) or v < least:
-            raise ValueError(f"{name} (--{name.replace('_', '-')}) must be an integer >= {least}, got {v!r}")
+            raise BadInput(f"{name} (--{name.replace('_', '-')}) must be an integer >= {least}, got {v!r}")
         if "instances" in name and v >= MAX_INSTANCES:  # the next split's shape seeds start there
-            raise ValueError(f"{name} (--{name.replace('_', '-')}) must be < {MAX_INSTANCES}, got {v}")
+            raise BadInput(f"{name} (--{name.replace('_', '-')}) must be < {MAX_INSTANCES}, got {v}")
     out = Path(out)
     if out.exists() and any(out.iterdir()):
         raise FileExistsError(f"{out} exists and is not empty; choose a new --out or delete it first")
+    n_cat = len(categories)
+    need = (split_bytes(n_cat * instances_per_category * samples_per_instance, n_cat * instances_per_category, cfg)
+            + split_bytes(n_cat * n_val * s_val, n_cat * n_val, cfg)
+            + split_bytes(n_cat * test_instances_per_category * s_test, n_cat * test_instances_per_category, cfg))  # fmt: skip
+    check_free_space(out.parent, need, f"the dataset {out}")
     tmp = out.with_name(out.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
@@ -504,8 +539,11 @@ def make_dataset(
         if test_instances_per_category > 0:
             n_t = _write_split(tmp / "test", categories, test_instances_per_category, "test", s_test, cfg, seed,
                                progress)  # fmt: skip
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
+    except BaseException as e:
+        shutil.rmtree(tmp, ignore_errors=True)  # no half-written dataset, no .tmp folder, whatever went wrong
+        if isinstance(e, OSError) and e.errno == errno.ENOSPC:
+            raise UserError(f"the disk filled up while writing {out} (nothing was kept): free some space or choose "
+                            f"another --out; the dataset needs about {need / 1e6:.1f} MB") from e  # fmt: skip
         raise
     if out.exists():
         out.rmdir()
@@ -536,22 +574,47 @@ class LegauDataset(torch.utils.data.Dataset):
             present = dataset_splits(root)
             if present:
                 hint = " (make-data --test-instances-per-category N writes one)" if split == "test" else ""
-                raise FileNotFoundError(f"no split {split!r} in {root}; the splits present are "
-                                        f"{', '.join(present)}{hint}")  # fmt: skip
-            raise FileNotFoundError(
+                raise MissingFile(f"no split {split!r} in {root}; the splits present are "
+                                  f"{', '.join(present)}{hint}")  # fmt: skip
+            raise MissingFile(
                 f"no dataset split at {self.root} (missing meta.json); make one with "
                 "`python -m legau_min make-data --out DIR`"
             )
-        self.meta = json.loads(meta_path.read_text())
+        # Every file is checked here, so a damaged one is named now, not as a numpy or zip error mid-training.
+        regen = ("regenerate the dataset (`python -m legau_min make-samples` for data_samples/, else make-data "
+                 "--out DIR with its original options, recorded in meta.json)")  # fmt: skip
+        try:
+            self.meta = json.loads(meta_path.read_text())
+            self.meta["config"]
+        except (ValueError, KeyError, TypeError, OSError) as e:
+            raise BadFile(f"cannot read {meta_path}: truncated or corrupt ({type(e).__name__}); {regen}") from e
         if self.meta.get("format_version") != FORMAT_VERSION:
-            raise ValueError(
+            raise BadInput(
                 f"{self.root} has dataset format {self.meta.get('format_version')}, this code reads "
                 f"{FORMAT_VERSION}; regenerate it with make-data"
             )
         self.cfg = DataConfig(**{k: tuple(v) if isinstance(v, list) else v for k, v in self.meta["config"].items()})
-        self.arrays = {k: np.load(self.root / f"{k}.npy", mmap_mode="r") for k in SAMPLE_FIELDS}
-        with np.load(self.root / "instances.npz") as f:
-            self.instances = {k: f[k] for k in f.files}
+        self.arrays = {}
+        S, N = self.cfg.crop, self.cfg.n_points
+        n = self.meta.get("n_samples")
+        for k, (shape, dt) in SAMPLE_FIELDS.items():
+            path = self.root / f"{k}.npy"
+            try:
+                a = np.load(path, mmap_mode="r")  # a short file: "mmap length is greater than file size"
+            except (ValueError, OSError, EOFError) as e:
+                why = "missing" if not path.exists() else f"truncated or corrupt ({e})"
+                raise BadFile(f"cannot read {path}: {why}; {regen}") from e
+            if a.dtype != dt or a.shape[1:] != shape(S, N) or (n is not None and len(a) != n):
+                raise BadFile(f"{path} holds {a.dtype} {a.shape}, not the {n} x {shape(S, N)} {np.dtype(dt)} "
+                              f"that meta.json describes; {regen}")  # fmt: skip
+            self.arrays[k] = a
+        inst_path = self.root / "instances.npz"
+        try:
+            with np.load(inst_path) as f:
+                self.instances = {k: f[k] for k in f.files}
+        except Exception as e:  # noqa: BLE001 (BadZipFile, EOFError, OSError, ValueError: all say "damaged")
+            why = "missing" if not inst_path.exists() else f"truncated or corrupt ({type(e).__name__})"
+            raise BadFile(f"cannot read {inst_path}: {why}; {regen}") from e
         from .text import category_text_embeddings
 
         self.text = category_text_embeddings()
@@ -623,10 +686,12 @@ def _add_sample_args(ap):
         help="depth noise sigma in metres (default %(default)s; 0 turns it off)",
     )
     ap.add_argument("--full-so3", action="store_true", help="uniform rotations instead of tabletop poses")
-    ap.add_argument("--points", type=int, default=DataConfig.n_points, help="points per sample")
-    ap.add_argument("--crop", type=int, default=DataConfig.crop, help="crop side in pixels")
-    ap.add_argument("--sup-views", type=int, default=DataConfig.sup_views, help="supervision views per instance")
-    ap.add_argument("--sup-res", type=int, default=DataConfig.sup_res, help="supervision render side in pixels")
+    ap.add_argument("--points", type=int, default=DataConfig.n_points, help="points per sample (default %(default)s)")
+    ap.add_argument("--crop", type=int, default=DataConfig.crop, help="crop side in pixels (default %(default)s)")
+    ap.add_argument("--sup-views", type=int, default=DataConfig.sup_views,
+                    help="supervision views per instance (default %(default)s)")  # fmt: skip
+    ap.add_argument("--sup-res", type=int, default=DataConfig.sup_res,
+                    help="supervision render side in pixels (default %(default)s)")  # fmt: skip
     # fmt: skip
 
 
@@ -638,11 +703,15 @@ def _cfg_from_args(a) -> DataConfig:
 def make_data_main(argv=None) -> int:
     """`python -m legau_min make-data`: write a synthetic dataset (train + held-out val, optionally a held-out
     test split) with a progress bar."""
-    ap = argparse.ArgumentParser(prog="python -m legau_min make-data", description=make_data_main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min make-data", description=make_data_main.__doc__)
     ap.add_argument("--out", required=True, help="output folder (must not exist or be empty)")
     ap.add_argument("--categories", nargs="+", default=CATEGORY_NAMES, help="default: all six")
-    ap.add_argument("--instances-per-category", type=int, default=8, help="training instances per category")
-    ap.add_argument("--samples-per-instance", type=int, default=20, help="training samples per instance")
+    ap.add_argument(
+        "--instances-per-category", type=int, default=8, help="training instances per category (default %(default)s)"
+    )
+    ap.add_argument(
+        "--samples-per-instance", type=int, default=20, help="training samples per instance (default %(default)s)"
+    )
     ap.add_argument(
         "--val-instances-per-category",
         type=int,
@@ -657,7 +726,9 @@ def make_data_main(argv=None) -> int:
         help="instances per category of a held-out test split (shape seeds 2,000,000 + i; default 0: none)",
     )
     ap.add_argument("--test-samples-per-instance", type=int, default=None, help="default: as for training")
-    ap.add_argument("--seed", type=int, default=0, help="seed of poses, crops, occluders and noise")
+    ap.add_argument(
+        "--seed", type=int, default=0, help="seed (>= 0) of poses, crops, occluders and noise (default %(default)s)"
+    )
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     _add_sample_args(ap)
     a = ap.parse_args(argv)
@@ -681,8 +752,8 @@ SAMPLES_RECIPE = dict(instances_per_category=4, samples_per_instance=12, val_ins
 
 def make_samples_main(argv=None) -> int:
     """`python -m legau_min make-samples`: regenerate data_samples/legau_samples (the committed data)."""
-    ap = argparse.ArgumentParser(prog="python -m legau_min make-samples", description=make_samples_main.__doc__)
-    ap.add_argument("--out", default=str(SAMPLES_DIR))
+    ap = ArgumentParser(prog="python -m legau_min make-samples", description=make_samples_main.__doc__)
+    ap.add_argument("--out", default=str(SAMPLES_DIR), help="output folder (default: data_samples/legau_samples)")
     a = ap.parse_args(argv)
     out = Path(a.out)
     if out.exists():
@@ -698,9 +769,9 @@ def bench_data_main(argv=None) -> int:
 
     from .shapes import make_object
 
-    ap = argparse.ArgumentParser(prog="python -m legau_min bench-data", description=bench_data_main.__doc__)
-    ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--views", type=int, default=120, help="views per timing run")
+    ap = ArgumentParser(prog="python -m legau_min bench-data", description=bench_data_main.__doc__)
+    ap.add_argument("--repeats", type=int, default=5, help="timing runs; the median is printed (default %(default)s)")
+    ap.add_argument("--views", type=int, default=120, help="views per timing run (default %(default)s)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
     print("renderer and sampler are numpy, one process; torch threads = 1 (not used)")

@@ -599,12 +599,15 @@ def load_split(root, split: str, max_samples: int | None = None, chunk: int = 25
 
 def train_main(argv=None) -> int:
     """`python -m legau_min train-encoder`: pretrain the ConvEncoder on a make-data folder, fit the PCA, save."""
-    import argparse
+    from .errors import ArgumentParser
 
     d = PretrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m legau_min train-encoder", description=train_main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min train-encoder", description=train_main.__doc__)
     ap.add_argument("--data", required=True, help="a folder written by `python -m legau_min make-data`")
-    ap.add_argument("--out", default=str(ENCODER_PATH), help="output file (default %(default)s)")
+    # required: a default of the shipped file would silently replace the tracked data_samples/image_encoder.pt
+    ap.add_argument("--out", required=True,
+                    help=f"output file, e.g. runs/encoder.pt (the shipped one is {ENCODER_PATH.name}: "
+                         "pass its path to replace it on purpose)")  # fmt: skip
     ap.add_argument("--steps", type=int, default=d.steps, help="optimisation steps (default %(default)s)")
     ap.add_argument("--batch", type=int, default=d.batch, help="samples per step (default %(default)s)")
     ap.add_argument("--lr", type=float, default=d.lr, help="AdamW peak learning rate (default %(default)s)")
@@ -670,9 +673,9 @@ def bench_forward(encoder: nn.Module, batch: int = 16, size: int = 64, repeats: 
 
 def probe_main(argv=None) -> int:
     """`python -m legau_min probe-encoder`: linear probe of the shipped (or given) encoder vs a random one."""
-    import argparse
+    from .errors import ArgumentParser
 
-    ap = argparse.ArgumentParser(prog="python -m legau_min probe-encoder", description=probe_main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min probe-encoder", description=probe_main.__doc__)
     ap.add_argument("--data", required=True, help="a make-data folder with train and val splits")
     ap.add_argument("--encoder", default=None, help=f"encoder file (default {ENCODER_PATH})")
     ap.add_argument("--seed", type=int, default=0, help="seed of the random-init baseline encoder")

@@ -27,7 +27,6 @@ What is measured (metrics.py holds the definitions; GUIDE section 4):
 
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from functools import lru_cache
@@ -37,6 +36,7 @@ import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES
+from .errors import ArgumentParser, BadInput, MissingFile, check_int
 from .files import atomic_write
 from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
 
@@ -360,7 +360,10 @@ def evaluate_indices(model, ds, indices, pose_from: str = "head", features=None,
 
 def format_tables(res: dict, title: str = "") -> str:
     """Markdown: the paper's table (AUC@IoU, VUS), then accuracies, mean errors and Chamfer-L1, in percent/cm."""
-    rows = list(res["per_category"].items()) + [("**mean (6 categories)**", res["overall"])]
+    n_cat = sum(k in CATEGORY_NAMES for k in res["per_category"])  # not the groups (mug (handle hidden), ...)
+    rows = list(res["per_category"].items()) + [
+        (f"**mean ({n_cat} categor{'y' if n_cat == 1 else 'ies'})**", res["overall"])
+    ]
 
     def table(cols, fmt):
         head = "| category | n | " + " | ".join(c for c, _ in cols) + " |"
@@ -373,10 +376,11 @@ def format_tables(res: dict, title: str = "") -> str:
 
     pct = lambda m, k: f"{100 * m[k]:.1f}" if k in m else ""  # noqa: E731
     cm = lambda m, k: f"{m[k]:.2f}" if k in m else ""  # noqa: E731
+    have = lambda keys: [(k, k) for k in keys if k in res["overall"]]  # noqa: E731 (no IoU without a true size)
     out = [f"### {title}" if title else "", "Paper layout (%, per category, mean over categories):", "",
-           table([(k, k) for k in TABLE_KEYS], pct), "", "Accuracies (%) and mean errors:", "",
-           table([(k, k) for k in ACC_KEYS] + [("rot err (deg)", "rot_deg_mean"), ("rot median (deg)", "rot_deg_median"),
-                                                 ("trans err (cm)", "trans_cm_mean")], lambda m, k: pct(m, k) if k in ACC_KEYS else cm(m, k))]  # fmt: skip
+           table(have(TABLE_KEYS), pct), "", "Accuracies (%) and mean errors:", "",
+           table(have(ACC_KEYS) + [("rot err (deg)", "rot_deg_mean"), ("rot median (deg)", "rot_deg_median"),
+                                   ("trans err (cm)", "trans_cm_mean")], lambda m, k: pct(m, k) if k in ACC_KEYS else cm(m, k))]  # fmt: skip
     shape_cols = [("Chamfer Gaussians", "chamfer_l1"), ("Chamfer medoid shape", "chamfer_l1_medoid"),
                   ("empty fields", "empty_fields"), ("silhouette IoU", "silhouette_iou"),
                   ("PSNR masked (dB)", "psnr_masked"), ("PSNR flat oracle (dB)", "psnr_flat_oracle")]  # fmt: skip
@@ -408,6 +412,9 @@ def write_results(res: dict, path, title: str = "") -> None:
             f.write(text)
 
 
+MESH_EXTENSIONS = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
+"""The mesh files `--meshes` folders are read for (trimesh's formats)."""
+
 # --- the user's own meshes --------------------------------------------------------------------------------
 
 
@@ -426,12 +433,15 @@ def mesh_batches(
 
     get_category(category)
     if size is not None and not size > 0:
-        raise ValueError(f"--size is a bounding-box diagonal in metres (> 0), got {size}")
+        raise BadInput(f"--size is a bounding-box diagonal in metres (> 0), got {size}")
     cfg, cid = DataConfig(diag=size), category_id(category)
     text = category_text_embeddings()[cid]
     items, surfaces = [], []
     for m_i, path in enumerate(paths):
-        mesh = load_mesh(path, category, up=up, front=front)
+        try:
+            mesh = load_mesh(path, category, up=up, front=front)
+        except ValueError as e:  # an unreadable file, bad --up/--front: the user's to fix
+            raise BadInput(f"--meshes: {e}") from e
         inst = {f"sup_{k}": v[None] for k, v in supervision_views(mesh, cfg).items()}
         surf = _sample_surface(mesh, 2048, np.random.default_rng([seed, m_i])).astype(np.float32)
         for k in range(samples):
@@ -453,7 +463,7 @@ def main(argv=None) -> int:
     from .data import SAMPLES_DIR, LegauDataset
     from .train import SHIPPED_CHECKPOINT, load_checkpoint
 
-    ap = argparse.ArgumentParser(prog="python -m legau_min eval", description=main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min eval", description=main.__doc__)
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
     ap.add_argument("--data", default=str(SAMPLES_DIR), help="dataset root (default: data_samples/legau_samples)")
     ap.add_argument("--split", default="val",
@@ -461,9 +471,10 @@ def main(argv=None) -> int:
                          "tunes on; make-data --test-instances-per-category writes it)")  # fmt: skip
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"], help="regressed pose or NOCS + Umeyama")
     ap.add_argument("--json", default=None, help="write the JSON here (and the markdown tables beside it, .md)")
-    ap.add_argument("--max-samples", type=int, default=None, help="score only this many (evenly spaced) samples")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--max-samples", type=int, default=None,
+                    help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip
+    ap.add_argument("--batch-size", type=int, default=32, help="samples per forward pass (default %(default)s)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="RANSAC seed (nocs) and mesh poses (--meshes)")
     ap.add_argument(
         "--meshes", default=None, help="folder of your mesh files (obj, ply, stl, glb, ...) instead of --split"
@@ -479,25 +490,62 @@ def main(argv=None) -> int:
         help="--meshes: bounding-box diagonal in metres (default: the category's range)",
     )
     ap.add_argument("--no-field-metrics", action="store_true", help="skip rendering the field (silhouette IoU, PSNR)")
+    ap.add_argument("--nocs-dir", default=None,
+                    help="a folder of frames in the NOCS layout (XXXX_color/depth/mask/coord.png, _meta.txt; "
+                         "export-nocs writes one) instead of --split: every instance of a known category is scored")  # fmt: skip
+    ap.add_argument("--intrinsics", default=None,
+                    help="--nocs-dir without pose files: fx,fy,cx,cy, OpenCV convention (default NOCS CAMERA's "
+                         "577.5,577.5,319.5,239.5; REAL275: 591.0125,590.16775,322.525,244.11084)")  # fmt: skip
     a = ap.parse_args(argv)
+    check_int(a.max_samples, "--max-samples", 1)
+    check_int(a.batch_size, "--batch-size", 1)
+    check_int(a.threads, "--threads", 1)
+    check_int(a.samples, "--samples", 1)
     torch.set_num_threads(a.threads)
     ds = None
+    if a.nocs_dir:
+        from .nocs_format import _four_floats, evaluate_nocs_dir, find_frames
+
+        find_frames(a.nocs_dir)  # before the checkpoint: a wrong folder fails fast
+        K = _four_floats(a.intrinsics, "--intrinsics") if a.intrinsics else None
+        model, blob = load_checkpoint(a.checkpoint)
+        res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed)
+        m = res.pop("meta")
+        where = (
+            f"{m['instances']} instances in {m['frames']} NOCS-layout frames of {a.nocs_dir}, truth from {m['gt_from']}"
+        )
+        res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from,
+                       **m}  # fmt: skip
+        title = f"{Path(a.checkpoint).name} (step {blob['step']}), pose from {a.pose_from}, {where}"
+        print(format_tables(res, title))
+        if a.json:
+            write_results(res, a.json, title)
+            print(f"wrote {a.json} and {Path(a.json).with_suffix('.md')}")
+        return 0
     if not a.meshes:
         try:  # before the checkpoint: a wrong --split should fail fast, naming the splits there are
             ds = LegauDataset(a.data, a.split)
         except FileNotFoundError as e:
             ap.error(str(e))
+    if a.meshes:  # before the checkpoint and the medoids: a wrong folder or category fails fast
+        from .categories import get_category
+
+        if a.category is None:
+            raise BadInput("--meshes needs --category NAME (the category of every mesh in the folder)")
+        try:
+            get_category(a.category)
+        except ValueError as e:
+            raise BadInput(f"--category: {e}") from e
+        if not Path(a.meshes).is_dir():
+            raise MissingFile(f"--meshes: no folder {a.meshes}")
+        paths = sorted(p for p in Path(a.meshes).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+        if not paths:
+            raise MissingFile(f"no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {a.meshes}")
     model, blob = load_checkpoint(a.checkpoint)
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset
     print(f"medoid shapes of training seeds 0-{MEDOID_SEEDS - 1}: {time.perf_counter() - t0:.1f} s")
     if a.meshes:
-        if a.category is None:
-            raise SystemExit("--meshes needs --category NAME (the category of every mesh in the folder)")
-        exts = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
-        paths = sorted(p for p in Path(a.meshes).iterdir() if p.suffix.lower() in exts)
-        if not paths:
-            raise SystemExit(f"no mesh files ({', '.join(sorted(exts))}) in {a.meshes}")
         res = evaluate_batches(model, mesh_batches(paths, a.category, a.up, a.front, a.samples, a.seed, a.size,
                                                    a.batch_size), a.pose_from, medoids, a.seed,
                                not a.no_field_metrics)  # fmt: skip

@@ -4,6 +4,8 @@ Single files the project writes (checkpoints, the encoder, feature caches, logs,
 `atomic_write` (a dataset is made atomic as a whole instead: `data.make_dataset` writes a temporary folder and
 renames it once complete): the data goes to a temporary file in the same folder, which is renamed over the target only once
 it is complete (`os.replace` is atomic within a file system); on any error the temporary file is removed.
+
+`folder_lock` keeps two training processes out of one run folder (a lock file with the owner's pid).
 """
 
 from __future__ import annotations
@@ -37,25 +39,105 @@ def read_tagged(path, fmt: str, version: int, what: str, fix: str) -> dict:
     """torch.load a legau_min file (weights only) and check its format tag and version.
 
     Each way it can be wrong gets an error that names the file and says how to fix it (`fix`, e.g. the command
-    that rebuilds it): missing (FileNotFoundError), truncated or not a torch file, another kind of file, or a
-    stale version (RuntimeError). Returns the loaded dict.
+    that rebuilds it): missing (errors.MissingFile, a FileNotFoundError), truncated or not a torch file, another
+    kind of file, or a stale version (errors.BadFile, a RuntimeError). Returns the loaded dict.
     """
     import torch  # late: this module is also used where torch is not needed
 
+    from .errors import BadFile, MissingFile
+
     path = Path(path)
     if not path.exists():
-        raise FileNotFoundError(f"{what} not found: {path}; {fix}")
+        raise MissingFile(f"{what} not found: {path}; {fix}")
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated zip, a file of another kind, ...
-        raise RuntimeError(
+        raise BadFile(
             f"cannot read {what} {path}: truncated or not a torch file ({type(e).__name__}: {str(e)[:200]}); {fix}"
         ) from e
     if not isinstance(blob, dict) or blob.get("format") != fmt:
-        raise RuntimeError(f"{path} is not a legau_min {what} (no '{fmt}' tag); {fix}")
+        raise BadFile(f"{path} is not a legau_min {what} (no '{fmt}' tag); {fix}")
     if blob.get("version") != version:
-        raise RuntimeError(
+        raise BadFile(
             f"{path} is a {what} of file version {blob.get('version')}; this code reads version {version} "
             f"(stale file); {fix}"
         )
     return blob
+
+
+# --- a run folder's lock ---------------------------------------------------------------------------------
+
+LOCK_NAME = "train.lock"
+
+
+def _lock_owner(path: Path):
+    """(pid, host) written in a lock file, or None when it cannot be read (being written, or garbled)."""
+    try:
+        pid, host = path.read_text().split()[:2]
+        return int(pid), host
+    except (OSError, ValueError):
+        return None
+
+
+def _owner_alive(pid: int, host: str) -> bool:
+    """Whether the lock's owner may still run. On another host this cannot be told: assume it does."""
+    import socket
+
+    if host != socket.gethostname():
+        return True
+    try:
+        os.kill(pid, 0)  # signal 0: only asks whether the process exists
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # it exists, as another user
+        return True
+    return True
+
+
+@contextmanager
+def folder_lock(folder, option: str = "--out"):
+    """`with folder_lock(run_dir): ...` holds `run_dir/train.lock` (the owner's pid and host) for the block.
+
+    A second holder gets errors.UserError naming the owning process. A lock whose process is gone (a kill -9,
+    a crash) is stale: it is replaced. The lock is removed on exit, error or not. Creation is atomic
+    (O_CREAT | O_EXCL), so two processes starting together cannot both win.
+    """
+    import socket
+    import time
+
+    from .errors import UserError
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    path = folder / LOCK_NAME
+    for _ in range(3):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY, 0o644)
+        except FileExistsError:
+            owner = _lock_owner(path)
+            if owner is None:  # just created by another process that has not written it yet, or garbled
+                try:
+                    young = time.time() - path.stat().st_mtime < 5.0
+                except FileNotFoundError:
+                    continue
+                if young:
+                    raise UserError(
+                        f"{folder} is being claimed by another process ({path}); use another {option}"
+                    ) from None
+            elif _owner_alive(*owner):
+                raise UserError(
+                    f"{folder} is in use by process {owner[0]} on {owner[1]} (lock file {path}); wait for it to "
+                    f"finish or stop it, or use another {option} (delete the lock file only if that process is gone)"
+                ) from None
+            path.unlink(missing_ok=True)  # stale: its owner is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(f"{os.getpid()} {socket.gethostname()}\n")
+        break
+    else:
+        raise UserError(f"could not take the lock {path}; use another {option}")
+    try:
+        yield path
+    finally:
+        if _lock_owner(path) == (os.getpid(), socket.gethostname()):
+            path.unlink(missing_ok=True)

@@ -7,14 +7,19 @@ pixels with a valid depth, back-projected at their pixel centres (i + 0.5, j + 0
 the pose (R, t) mapping canonical coordinates to the camera, the bounding-box size, the NOCS of every point and
 the Gaussians in the canonical frame (optionally saved as a 3DGS .ply), plus a figure.
 
-Bad input gets a clear error: wrong shapes, an empty mask, an unknown category, too few valid depth
-pixels (NaN, inf or <= 0 depth inside the mask are dropped with a warning), a checkpoint that is not one
-(see train.load_checkpoint).
+Bad input gets a clear error (errors.BadInput, a ValueError): wrong shapes, an empty mask, an unknown category,
+too few valid depth pixels (NaN, inf or <= 0 depth inside the mask are dropped with a warning), depth that is
+not in metres (median above 10 m inside the mask), a full-frame K given with a crop (the principal point more
+than 4 crop sides from the crop's centre; the training crops reach 2.7), a checkpoint that is not one (see
+train.load_checkpoint).
+
+A full RGB-D frame goes through `predict_frame` (`predict --rgb --depth --mask --intrinsics`): it crops the
+object as the training crops were made (`crop_box`, `crop_frame`) and converts the sensor conventions (uint8 or
+uint16 images, millimetre depth, 0/255 masks, instance-id masks, OpenCV intrinsics).
 """
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import warnings
@@ -25,9 +30,13 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from .errors import ArgumentParser, BadInput, MissingFile
 from .files import atomic_write
 
 MIN_POINTS = 16  # fewest valid depth pixels in the mask that a prediction is attempted from
+MAX_DEPTH_M = 10.0  # a median depth above this inside the mask is not in metres (millimetres, most likely)
+MAX_PP_SIDES = 4.0  # a crop's principal point farther than this many crop sides from its centre: a full-frame K
+MAX_CROP_RATIO = 4.0  # crop side / mask-box side above this warns (training crops: median 1.5, at most 2.9)
 
 
 @dataclass
@@ -46,6 +55,7 @@ class Prediction:
     n_dropped: int  # mask pixels dropped for NaN/inf/zero/negative depth
     gaussians: dict | None  # means (K, 3), quats (K, 4), scales (K, 3), opacities (K,), colors (K, 3),
     # features (K, C_f) or None, all canonical; None when the model has no field
+    crop: dict | None = None  # predict_frame only: the crop taken from the frame, {"x0", "y0", "side", "K"}
 
 
 def _as_array(x, name: str) -> np.ndarray:
@@ -57,38 +67,68 @@ def _as_array(x, name: str) -> np.ndarray:
         raise TypeError(f"{name} must be an array, got {type(x).__name__}") from e
 
 
-def check_inputs(rgb, depth, mask, K, category: str):
+def check_depth_units(depth: np.ndarray, mask: np.ndarray, scale_hint: str = "--depth-scale 0.001") -> None:
+    """BadInput when the median valid depth inside the mask is above MAX_DEPTH_M: it is not in metres."""
+    d = depth[mask & np.isfinite(depth) & (depth > 0)]
+    if len(d) and float(np.median(d)) > MAX_DEPTH_M:
+        raise BadInput(f"the depth inside the mask has a median of {float(np.median(d)):.1f} m: it is not in metres "
+                       f"(a sensor's millimetres?); scale it, e.g. {scale_hint} for millimetres")  # fmt: skip
+
+
+def check_inputs(rgb, depth, mask, K, category: str, check_principal_point: bool = True):
     """Validate and normalise the inputs -> rgb (H, W, 3) float32 in [0, 1], depth (H, W) float64 metres,
-    mask (H, W) bool, K (3, 3) float64, category id. Raises ValueError naming the problem and the fix."""
+    mask (H, W) bool, K (3, 3) float64, category id. Raises BadInput (a ValueError) naming the problem and the fix.
+
+    check_principal_point: refuse a K whose principal point lies more than MAX_PP_SIDES crop sides from the
+    crop's centre (a full-frame K given with a crop; predict_frame computes its crop's K and skips this)."""
     from .categories import category_id
 
-    cid = category_id(category)  # ValueError listing the known categories
+    try:
+        cid = category_id(category)  # ValueError listing the known categories
+    except ValueError as e:
+        raise BadInput(str(e)) from e
     rgb, depth, mask, K = (_as_array(a, n) for a, n in ((rgb, "rgb"), (depth, "depth"), (mask, "mask"), (K, "K")))
     if rgb.ndim != 3 or rgb.shape[-1] != 3:
-        raise ValueError(f"rgb must be an (H, W, 3) crop (channels last), got shape {rgb.shape}")
+        raise BadInput(f"rgb must be an (H, W, 3) crop (channels last), got shape {rgb.shape}")
     H, W = rgb.shape[:2]
     if H % 4 or W % 4 or H < 8 or W < 8:
-        raise ValueError(f"the crop must be at least 8 px with sides multiples of 4 (the encoder's stride), got {H} x {W}; "
+        raise BadInput(f"the crop must be at least 8 px with sides multiples of 4 (the encoder's stride), got {H} x {W}; "
                          "resize it (and scale K: geometry.crop_intrinsics)")  # fmt: skip
     if depth.shape != (H, W):
-        raise ValueError(f"depth must be (H, W) = {(H, W)} metres like the crop, got shape {depth.shape}")
+        raise BadInput(f"depth must be (H, W) = {(H, W)} metres like the crop, got shape {depth.shape}")
     if mask.shape != (H, W):
-        raise ValueError(f"mask must be (H, W) = {(H, W)} like the crop, got shape {mask.shape}")
+        raise BadInput(f"mask must be (H, W) = {(H, W)} like the crop, got shape {mask.shape}")
     if K.shape != (3, 3):
-        raise ValueError(f"K must be the 3 x 3 intrinsics of the crop (pixels), got shape {K.shape}")
+        raise BadInput(f"K must be the 3 x 3 intrinsics of the crop (pixels), got shape {K.shape}")
     K = K.astype(np.float64)
     if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
-        raise ValueError(f"K must be finite with positive focal lengths, got {K.tolist()}")
+        raise BadInput(f"K must be finite with positive focal lengths, got {K.tolist()}")
     if rgb.dtype == np.uint8:
         rgb = rgb.astype(np.float32) / 255
     else:
         rgb = rgb.astype(np.float32)
         if not np.isfinite(rgb).all() or rgb.min() < 0 or rgb.max() > 1:
-            raise ValueError("a float rgb crop must be finite and in [0, 1] (pass uint8 0..255 images as uint8)")
+            raise BadInput("a float rgb crop must be finite and in [0, 1] (pass uint8 0..255 images as uint8)")
+    if mask.dtype.kind in "iu" and not set(np.unique(mask).tolist()) <= {0, 1, 255}:
+        raise BadInput("the mask holds values other than 0, 1 and 255: an instance-id image? Pass mask == ID "
+                       "(or the whole frame to predict_frame with instance=ID)")  # fmt: skip
     mask = mask.astype(bool)
     if not mask.any():
-        raise ValueError("the mask is empty: no object pixel to predict from (check the segmentation)")
-    return rgb, depth.astype(np.float64), mask, K, cid
+        raise BadInput("the mask is empty: no object pixel to predict from (check the segmentation)")
+    pp_sides = float(np.hypot(K[0, 2] - W / 2, K[1, 2] - H / 2)) / max(H, W)
+    if check_principal_point and pp_sides > MAX_PP_SIDES:
+        raise BadInput(f"K's principal point ({K[0, 2]:.1f}, {K[1, 2]:.1f}) is {pp_sides:.1f} crop sides from the "
+                       f"centre of this {W} x {H} crop: a full-frame K given with a crop? Give the crop's own K "
+                       "(geometry.crop_intrinsics), or the whole frame to predict_frame (predict --rgb ...)")  # fmt: skip
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    ratio = max(H, W) / max(rows[-1] + 1 - rows[0], cols[-1] + 1 - cols[0])
+    if ratio > MAX_CROP_RATIO:
+        warnings.warn(f"the object's mask spans only 1/{ratio:.1f} of the crop; the model was trained on crops of "
+                      "about 1.5 times the mask (at most 2.9): a full frame? Use predict_frame (predict --rgb "
+                      "--depth --mask --intrinsics), which crops it", stacklevel=3)  # fmt: skip
+    depth = depth.astype(np.float64)
+    check_depth_units(depth, mask, "depth * 0.001 for millimetres (predict --depth-scale 0.001)")
+    return rgb, depth, mask, K, cid
 
 
 def sample_points(depth, mask, K, n: int, seed=0):
@@ -104,7 +144,7 @@ def sample_points(depth, mask, K, n: int, seed=0):
                       stacklevel=3)  # fmt: skip
     pix = np.flatnonzero(valid)
     if len(pix) < MIN_POINTS:
-        raise ValueError(f"only {len(pix)} mask pixels have a valid depth; at least {MIN_POINTS} are needed "
+        raise BadInput(f"only {len(pix)} mask pixels have a valid depth; at least {MIN_POINTS} are needed "
                          "(is depth in metres, with 0 or NaN only where there is no measurement?)")  # fmt: skip
     rng = np.random.default_rng(seed)
     pix = rng.choice(pix, n, replace=len(pix) < n)
@@ -129,20 +169,22 @@ def load_model(model_or_path):
 
 
 @torch.no_grad()
-def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head", seed: int = 0) -> Prediction:
+def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head", seed: int = 0,
+            check_principal_point: bool = True) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of the object in one RGB-D crop (see the module docstring).
 
     model: a LEGAU module or a checkpoint path; rgb (H, W, 3) uint8 or float [0, 1]; depth (H, W) metres (0 or
     NaN = no measurement); mask (H, W) bool; K (3, 3) crop intrinsics; category: a registry name.
     pose_from: "head" or "nocs". seed: which points are drawn (and the RANSAC of pose_from="nocs").
+    check_principal_point: see check_inputs (predict_frame turns it off for the crops it makes).
     """
     from .geometry import pose_from_nocs
     from .text import category_text_embeddings
 
     if pose_from not in ("head", "nocs"):
-        raise ValueError(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
+        raise BadInput(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
     model = load_model(model)
-    rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category)
+    rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
     pts, uv, n_valid, n_dropped = sample_points(depth, mask, K, model.cfg.n_points, seed)
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
     batch = SimpleNamespace(rgb=f32(rgb).permute(0, 3, 1, 2).contiguous(), points=f32(pts), uv=f32(uv),
@@ -160,6 +202,216 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
              for k in ("means", "quats", "scales", "opacities", "colors", "features")}  # fmt: skip
     return Prediction(category, np.asarray(R), np.asarray(t), np.asarray(size), pose_from, nocs, pts, uv,
                       n_valid, n_dropped, g)  # fmt: skip
+
+
+# --- full RGB-D frames ------------------------------------------------------------------------------------
+
+CROP_CONTEXT = 1.5
+"""Crop side / the mask's bounding-box longer side. The training crops are squares of 1.15-1.35 times the
+*projected 3D box* (the true pose, which a user does not have); measured against the *visible mask's* box, the
+median ratio of crop side to mask-box longer side is 1.49 on data/legau_small/train (6,000 of its 15,360
+samples) and 1.52 on data_samples/legau_samples/train (288): the mask is smaller than the 3D box's projection
+(occluders, thin parts seen edge-on). 1.5 reproduces the training framing from a mask alone."""
+
+
+def crop_box(mask: np.ndarray, context: float = CROP_CONTEXT) -> tuple[float, float, float]:
+    """The crop rule: (x0, y0, side) in continuous frame pixels of the square to cut around the mask.
+
+    mask: (H, W) bool. The mask's bounding box covers columns i_lo..i_hi and rows j_lo..j_hi, i.e. the continuous
+    box [i_lo, i_hi + 1) x [j_lo, j_hi + 1) (pixel (i, j) covers [i, i + 1) x [j, j + 1), GUIDE section 2). The
+    crop is the square centred on that box with side = context x its longer side; x0, y0 is its top-left corner
+    (it may reach outside the frame: those pixels read as empty).
+    """
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    if not len(rows):
+        raise BadInput("the mask is empty: no object pixel to crop around (check the segmentation or --instance)")
+    x_lo, x_hi, y_lo, y_hi = cols[0], cols[-1] + 1.0, rows[0], rows[-1] + 1.0
+    side = context * max(x_hi - x_lo, y_hi - y_lo)
+    return (x_lo + x_hi) / 2 - side / 2, (y_lo + y_hi) / 2 - side / 2, float(side)
+
+
+def crop_frame(rgb, depth, mask, K, size: int = 64, context: float = CROP_CONTEXT) -> dict:
+    """Cut the crop_box square out of a full frame and resize it to size x size -> {"rgb", "depth", "mask", "K",
+    "x0", "y0", "side"}.
+
+    rgb (H, W, 3), depth (H, W) metres, mask (H, W) bool, K (3, 3) of the frame in this project's convention
+    (pixel centres at i + 0.5). Every output pixel takes the frame pixel under its centre (nearest neighbour):
+    crop pixel (i, j) has its centre at frame coordinate x0 + (i + 0.5) side / size, so it reads frame pixel
+    floor(that). Nearest keeps depth and mask free of blends across the object's edge, and for colour it is what
+    the training crops are (rendered with one ray per pixel centre, no anti-aliasing). Pixels outside the frame
+    are empty (colour 0, depth 0 = no measurement, not in the mask). K of the crop: geometry.crop_intrinsics(K,
+    x0, y0, size / side): a pixel of the crop sees the same ray as the frame point under it.
+    """
+    from .geometry import crop_intrinsics
+
+    x0, y0, side = crop_box(mask, context)
+    H, W = mask.shape
+    centres = (np.arange(size) + 0.5) * side / size
+    cols, rows = np.floor(x0 + centres).astype(np.int64), np.floor(y0 + centres).astype(np.int64)
+    inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None, :]
+    r, c = rows.clip(0, H - 1)[:, None], cols.clip(0, W - 1)[None, :]
+    return {
+        "rgb": np.where(inside[..., None], rgb[r, c], 0).astype(rgb.dtype),
+        "depth": np.where(inside, depth[r, c], 0.0),
+        "mask": inside & mask[r, c],
+        "K": crop_intrinsics(K, x0, y0, size / side),
+        "x0": float(x0),
+        "y0": float(y0),
+        "side": float(side),
+    }
+
+
+def opencv_to_ours(K) -> np.ndarray:
+    """A K in the OpenCV convention (pixel centres at integers: NOCS's 319.5, 239.5 for 640 x 480) in this
+    project's (pixel centres at i + 0.5): cx + 0.5, cy + 0.5."""
+    K = np.array(K, dtype=np.float64)
+    K[0, 2] += 0.5
+    K[1, 2] += 0.5
+    return K
+
+
+def frame_inputs(rgb, depth, mask, K, depth_scale: float = 1.0, instance: int | None = None,
+                 k_convention: str = "opencv") -> tuple:  # fmt: skip
+    """Sensor conventions to this project's -> rgb (H, W, 3), depth (H, W) float64 metres, mask (H, W) bool, K ours.
+
+    rgb: uint8, uint16 or float in [0, 1]; an alpha channel is dropped. depth: (H, W) of any number type (an
+    8- or 16-bit PNG, a float array), or (H, W, 3|4) in NOCS CAMERA's 3-channel encoding, G x 256 + R (in file
+    RGB order; NOCS's loader reads BGR, channels 1 and 2); then times depth_scale (0.001 for millimetres).
+    mask: {0, 1} or {0, 255} (or bool) is the object; any other image is instance ids and needs `instance`
+    (NOCS: 255 = background). K: (3, 3), or (fx, fy, cx, cy); k_convention "opencv" (default: what sensors and
+    NOCS give) or "legau" (this project's, pixel centres at i + 0.5).
+    """
+    rgb, depth, mask = (np.asarray(a) for a in (rgb, depth, mask))
+    if rgb.ndim != 3 or rgb.shape[-1] not in (3, 4):
+        raise BadInput(f"rgb must be an (H, W, 3) colour image, got shape {rgb.shape}")
+    rgb = rgb[..., :3]
+    if rgb.dtype == np.uint16:
+        rgb = (rgb / 65535).astype(np.float32)
+    H, W = rgb.shape[:2]
+    if depth.ndim == 3 and depth.shape[-1] in (3, 4):  # NOCS CAMERA: two 8-bit channels of a 16-bit depth
+        depth = depth[..., 1].astype(np.float64) * 256 + depth[..., 0]
+    if depth.shape != (H, W):
+        raise BadInput(f"depth must be (H, W) = {(H, W)} like rgb (or CAMERA's (H, W, 3)), got shape {depth.shape}")
+    if not depth_scale > 0:
+        raise BadInput(f"--depth-scale must be > 0 (metres per depth unit, 0.001 for millimetres), got {depth_scale}")
+    depth = depth.astype(np.float64) * depth_scale
+    if mask.ndim == 3:
+        if not (mask == mask[..., :1]).all():
+            raise BadInput(f"mask must be a single-channel image, got {mask.shape[-1]} differing channels")
+        mask = mask[..., 0]
+    if mask.shape != (H, W):
+        raise BadInput(f"mask must be (H, W) = {(H, W)} like rgb, got shape {mask.shape}")
+    if instance is not None:
+        if not (mask == instance).any():
+            ids = np.unique(mask)
+            raise BadInput(f"no pixel of the mask has instance id {instance}; its values are {ids[:20].tolist()}")
+        mask = mask == instance
+    elif mask.dtype != bool:
+        values = set(np.unique(mask).tolist())
+        if not (values <= {0, 1} or values <= {0, 255}):
+            shown = sorted(values)[:12]
+            raise BadInput(f"the mask has values {shown}{' ...' if len(values) > 12 else ''}: an instance-id image "
+                           "(NOCS: 255 = background)? Pick the object with --instance ID (instance=ID); a binary "
+                           "mask must be {0, 1} or {0, 255}")  # fmt: skip
+        mask = mask > 0
+    K = np.asarray(K, dtype=np.float64)
+    if K.shape == (4,):
+        from .geometry import intrinsics
+
+        K = intrinsics(*K)
+    if K.shape != (3, 3):
+        raise BadInput(f"K must be (3, 3) or fx, fy, cx, cy, got shape {K.shape}")
+    if k_convention not in ("opencv", "legau"):
+        raise BadInput(f"k_convention must be 'opencv' or 'legau', got {k_convention!r}")
+    return rgb, depth, mask, opencv_to_ours(K) if k_convention == "opencv" else K
+
+
+def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: float = 1.0,
+                  instance: int | None = None, k_convention: str = "opencv", pose_from: str = "head", seed: int = 0,
+                  crop_size: int = 64, context: float = CROP_CONTEXT) -> Prediction:  # fmt: skip
+    """Pose, size, NOCS and Gaussians of one object in a full RGB-D frame.
+
+    The inputs follow the sensors' conventions (frame_inputs: uint8/uint16/float rgb, depth x depth_scale in
+    metres, a 0/1, 0/255 or instance-id mask with `instance`, K in the OpenCV convention by default). The
+    object is cropped by the crop rule (crop_box: a square centred on the mask's bounding box, CROP_CONTEXT =
+    1.5 x its longer side), resized to crop_size (the model's training crop, 64) nearest-neighbour, with the
+    crop's K from geometry.crop_intrinsics, and predicted as `predict` does. R, t and size are in the frame's
+    camera, metres (the crop is the same camera, so no change of frame is needed). `crop` holds x0, y0, side
+    (frame pixels, pixel (i, j) covering [i, i + 1) x [j, j + 1)) and the crop's K (this project's convention).
+    """
+    rgb, depth, mask, K = frame_inputs(rgb, depth, mask, K, depth_scale, instance, k_convention)
+    check_depth_units(depth, mask)
+    c = crop_frame(rgb, depth, mask, K, crop_size, context)
+    pp_sides = float(np.hypot(c["K"][0, 2] - crop_size / 2, c["K"][1, 2] - crop_size / 2)) / crop_size
+    if pp_sides > MAX_PP_SIDES:  # not an error here (the K is ours), but outside what the model was trained on
+        warnings.warn(f"the object is {pp_sides:.1f} crop sides off the optical axis (training crops: at most "
+                      "2.7): small and far from the image centre, outside the training distribution", stacklevel=2)  # fmt: skip
+    pred = predict(model, c["rgb"], c["depth"], c["mask"], c["K"], category, pose_from=pose_from, seed=seed,
+                   check_principal_point=False)  # fmt: skip
+    pred.crop = {k: c[k] for k in ("x0", "y0", "side", "K")}
+    return pred
+
+
+def frame_figure(pred: Prediction, rgb, K, title: str = ""):
+    """The full frame with the crop square and the predicted box and axes (K: the frame's, this project's
+    convention). Returns the matplotlib Figure."""
+    import matplotlib.pyplot as plt
+
+    from . import viz
+
+    rgb = np.asarray(rgb)
+    rgb = rgb / 65535 if rgb.dtype == np.uint16 else rgb
+    H, W = rgb.shape[:2]
+    fig, ax = plt.subplots(figsize=(6.4 * min(1.0, W / max(H, W)), 6.4 * min(1.0, H / max(H, W))))
+    ax.imshow(rgb, interpolation="nearest")
+    if pred.crop is not None:
+        x0, y0, side = pred.crop["x0"], pred.crop["y0"], pred.crop["side"]
+        ax.add_patch(plt.Rectangle((x0, y0), side, side, fill=False, ec="cyan", lw=1, ls="--"))
+    viz.draw_pose(ax, pred.R, pred.t, pred.size, K, colour="magenta")
+    ax.set_xlim(0, W), ax.set_ylim(H, 0), ax.axis("off")
+    ax.set_title(title or f"{pred.category}: predicted box and axes (crop dashed)", fontsize=9)
+    fig.tight_layout()
+    return fig
+
+
+def read_image(path, what: str) -> np.ndarray:
+    """An image file as an array: PNG/JPEG/TIFF through skimage.io.imread (16-bit PNGs stay integers, where
+    matplotlib.image.imread would rescale them to [0, 1]), or a .npy array."""
+    path = Path(path)
+    if not path.exists():
+        raise MissingFile(f"{what}: no file {path}")
+    try:
+        if path.suffix.lower() == ".npy":
+            return np.load(path)
+        from skimage.io import imread
+
+        return np.asarray(imread(path))
+    except Exception as e:  # noqa: BLE001 (any reader failure means: not a readable image)
+        raise BadInput(f"{what}: cannot read {path} as an image ({type(e).__name__}: {str(e)[:120]})") from e
+
+
+def parse_intrinsics(text: str) -> np.ndarray:
+    """--intrinsics: "fx,fy,cx,cy" or a file holding a 3 x 3 K (.npy, .json, or text) -> (3, 3), as given."""
+    from .geometry import intrinsics
+
+    p = Path(text)
+    if p.exists():
+        try:
+            K = np.load(p) if p.suffix == ".npy" else np.array(json.loads(p.read_text())) if p.suffix == ".json" \
+                else np.loadtxt(p)  # fmt: skip
+        except Exception as e:  # noqa: BLE001
+            raise BadInput(f"--intrinsics: cannot read a 3 x 3 K from {p} ({type(e).__name__})") from e
+        K = np.asarray(K, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise BadInput(f"--intrinsics: {p} holds shape {K.shape}, not a 3 x 3 K")
+        return K
+    try:
+        values = [float(v) for v in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != 4:
+        raise BadInput(f"--intrinsics must be fx,fy,cx,cy (pixels, OpenCV convention) or a K file, got {text!r}")
+    return intrinsics(*values)
 
 
 # --- rendering and the figure ----------------------------------------------------------------------------
@@ -267,47 +519,80 @@ def save_figure(fig, path) -> None:
 
 
 def main(argv=None) -> int:
-    """`python -m legau_min predict`: pose, size, NOCS and Gaussians for one RGB-D crop, with a figure."""
+    """`python -m legau_min predict`: pose, size, NOCS and Gaussians for one RGB-D crop or one object in a full
+    frame (--rgb --depth --mask --intrinsics --category), with a figure."""
     import matplotlib
 
     matplotlib.use("Agg")
     from .train import SHIPPED_CHECKPOINT
 
-    ap = argparse.ArgumentParser(prog="python -m legau_min predict", description=main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min predict", description=main.__doc__)
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
-    ap.add_argument("--input", default=None, help=".npz with rgb (H, W, 3), depth (H, W) metres, mask (H, W), K (3, 3)")
-    ap.add_argument("--category", default=None, help="the object's category (required with --input)")
-    ap.add_argument("--data", default=None, help="or: a dataset root (default data_samples) and --index")
-    ap.add_argument("--split", default="val")
-    ap.add_argument("--index", type=int, default=0)
-    ap.add_argument("--pose-from", default="head", choices=["head", "nocs"])
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rgb", default=None, help="a full frame: colour image (PNG/JPEG, uint8 or uint16, or .npy)")
+    ap.add_argument("--depth", default=None,
+                    help="with --rgb: depth image (8/16-bit PNG, NOCS CAMERA's 3-channel G x 256 + R, or a .npy "
+                         "float array), times --depth-scale")  # fmt: skip
+    ap.add_argument("--mask", default=None,
+                    help="with --rgb: object mask, {0, 1} or {0, 255}; an instance-id image needs --instance")  # fmt: skip
+    ap.add_argument("--instance", type=int, default=None, help="with --mask: the object's instance id in the mask")
+    ap.add_argument("--intrinsics", default=None,
+                    help="with --rgb: fx,fy,cx,cy of the frame in pixels, OpenCV convention (pixel centres at "
+                         "integers: NOCS CAMERA's are 577.5,577.5,319.5,239.5), or a file with the 3 x 3 K")  # fmt: skip
+    ap.add_argument("--depth-scale", type=float, default=1.0,
+                    help="metres per depth unit (default 1: metres; 0.001 for millimetre PNGs)")  # fmt: skip
+    ap.add_argument("--input", default=None,
+                    help="or: a crop .npz with rgb (H, W, 3), depth (H, W) metres, mask (H, W), K (3, 3) of the "
+                         "crop in this project's convention (pixel centres at i + 0.5)")  # fmt: skip
+    ap.add_argument("--category", default=None, help="the object's category (required with --rgb and --input)")
+    ap.add_argument("--data", default=None, help="or: a dataset root (default data_samples/legau_samples) and --index")
+    ap.add_argument("--split", default="val", help="with --data: the split (default %(default)s)")
+    ap.add_argument("--index", type=int, default=0, help="with --data: the sample's index (default %(default)s)")
+    ap.add_argument("--pose-from", default="head", choices=["head", "nocs"],
+                    help="the regressed pose (default) or NOCS + RANSAC Umeyama")  # fmt: skip
+    ap.add_argument("--seed", type=int, default=0, help="which points are drawn, and the RANSAC's seed (default 0)")
+    ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
-    truth = None
-    if a.input:
-        if a.category is None:
-            raise SystemExit("--input needs --category NAME")
-        with np.load(a.input) as f:
-            missing = [k for k in ("rgb", "depth", "mask", "K") if k not in f.files]
-            if missing:
-                raise SystemExit(f"{a.input} lacks {missing}; it needs rgb, depth, mask and K")
-            rgb, depth, mask, K = (f[k] for k in ("rgb", "depth", "mask", "K"))
-        category = a.category
+    truth, frame = None, None
+    if a.rgb:
+        missing = [f"--{k}" for k in ("depth", "mask", "intrinsics", "category") if getattr(a, k) is None]
+        if missing:
+            raise BadInput(f"--rgb (a full frame) needs {', '.join(missing)} too")
+        rgb, depth, mask = (read_image(getattr(a, k), f"--{k}") for k in ("rgb", "depth", "mask"))
+        K = parse_intrinsics(a.intrinsics)
+        p = predict_frame(a.checkpoint, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
+                          instance=a.instance, pose_from=a.pose_from, seed=a.seed)  # fmt: skip
+        category, frame = a.category, (rgb, opencv_to_ours(K))
     else:
-        from .categories import CATEGORY_NAMES
-        from .data import DEPTH_UNIT, SAMPLES_DIR, LegauDataset
+        if a.input:
+            if a.category is None:
+                raise BadInput("--input needs --category NAME")
+            if not Path(a.input).exists():
+                raise MissingFile(f"--input: no file {a.input}")
+            with np.load(a.input) as f:
+                missing = [k for k in ("rgb", "depth", "mask", "K") if k not in f.files]
+                if missing:
+                    raise BadInput(f"{a.input} lacks {missing}; it needs rgb, depth, mask and K")
+                rgb, depth, mask, K = (f[k] for k in ("rgb", "depth", "mask", "K"))
+            depth = depth * a.depth_scale
+            category = a.category
+        else:
+            from .categories import CATEGORY_NAMES
+            from .data import DEPTH_UNIT, SAMPLES_DIR, LegauDataset
 
-        ds = LegauDataset(a.data or SAMPLES_DIR, a.split)
-        rec = ds.record(a.index)
-        rgb, depth, mask, K = rec["rgb"], rec["depth"] * DEPTH_UNIT, rec["mask"], rec["K"]
-        category = CATEGORY_NAMES[int(ds.instances["category_id"][rec["instance"]])]
-        if a.category is not None and a.category != category:
-            raise SystemExit(f"sample {a.index} is a {category}, not a {a.category}")
-        truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"]}
-    p = predict(a.checkpoint, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
+            ds = LegauDataset(a.data or SAMPLES_DIR, a.split)
+            if not 0 <= a.index < len(ds):
+                raise BadInput(f"--index {a.index} is out of range: split {a.split!r} of {ds.root.parent} has "
+                               f"{len(ds)} samples (0..{len(ds) - 1})")  # fmt: skip
+            rec = ds.record(a.index)
+            rgb, depth, mask, K = rec["rgb"], rec["depth"] * DEPTH_UNIT, rec["mask"], rec["K"]
+            category = CATEGORY_NAMES[int(ds.instances["category_id"][rec["instance"]])]
+            if a.category is not None and a.category != category:
+                raise BadInput(f"sample {a.index} is a {category}, not a {a.category}")
+            truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"]}
+        p = predict(a.checkpoint, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
     np.set_printoptions(precision=4, suppress=True)
     print(f"{category}: pose from {p.pose_from}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
     print(f"  R =\n{p.R}\n  t (m) = {p.t}\n  size (m) = {p.size}")
@@ -320,16 +605,25 @@ def main(argv=None) -> int:
         "t": p.t.tolist(),
         "size": p.size.tolist(),
     }
-    with atomic_write(out / "prediction.json", "w") as f:
-        json.dump(rec, f, indent=1)
-    fig = prediction_figure(p, rgb, K, truth, title=f"{category}, pose from {p.pose_from}")
-    save_figure(fig, out / "predict.png")
-    print(f"wrote {out / 'prediction.json'} and {out / 'predict.png'}")
+    if p.crop is not None:
+        rec["crop"] = {"x0": p.crop["x0"], "y0": p.crop["y0"], "side": p.crop["side"], "K": p.crop["K"].tolist()}
+    for path in [out / "prediction.json"] + ([Path(a.json)] if a.json else []):
+        with atomic_write(path, "w") as f:
+            json.dump(rec, f, indent=1)
+    if frame is not None:
+        fig = frame_figure(p, frame[0][..., :3], frame[1], title=f"{category}, pose from {p.pose_from}")
+        figures = [("predict.png", fig)]
+    else:
+        figures = [("predict.png", prediction_figure(p, rgb, K, truth, title=f"{category}, pose from {p.pose_from}"))]
+    for name, fig in figures:
+        save_figure(fig, out / name)
+    print(f"wrote {out / 'prediction.json'}{' and ' + a.json if a.json else ''} and {out / 'predict.png'}")
     if a.ply and p.gaussians is not None:
         from .splat import save_ply
 
         g = p.gaussians
         cols = g["colors"] if g["features"] is None else np.concatenate([g["colors"], g["features"]], 1)
         save_ply(out / "gaussians.ply", g["means"], g["quats"], g["scales"], g["opacities"], cols)
-        print(f"wrote {out / 'gaussians.ply'}")
+        print(f"wrote {out / 'gaussians.ply'} (Gaussians in the canonical frame: bounding-box diagonal 1, "
+              "centred, y up; multiply by the object's diagonal for metres)")  # fmt: skip
     return 0

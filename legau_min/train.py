@@ -17,6 +17,13 @@ Choices the paper leaves open (or that a CPU forces), decided here:
   [rgb, features] per view) unless `LossWeights.feature_grad_to_geometry` is False, which costs a second
   splat with detached geometry (Feature 3DGS's behaviour); the default here is True because the second splat
   would nearly double the step (see `bench-train`).
+- The loss balance (`LossWeights`, measured by `bench-train --grad-shares`): the rendered terms' gradient enters
+  the shared trunk scaled by `render_to_trunk` (0.01; the Gaussian decoder gets all of it), and the decoder's
+  gradient is clipped apart from the rest's. Under the paper's plain sum the rendered terms sent the trunk about
+  10 times the gradient of the NOCS and pose terms and the clip scaled every step down about 4 times; the
+  objects with a front were then posed poorly (README, "Loss balance").
+- The field is watched: every step logs `opaque_min`, the fewest Gaussians with opacity >= 0.5 in a sample of the
+  batch, and the log warns when a field has emptied (the collapse the first recipe showed in short runs).
 - Translation and size losses are L1 in canonical units (metres divided by the object's diagonal): in metres
   a 1 cm error of a 15 cm mug would cost 0.01 and the pose terms would barely move the network.
 - Feature-loss targets: the frozen image encoder's features of every supervision view, reduced by its
@@ -32,7 +39,6 @@ Choices the paper leaves open (or that a CPU forces), decided here:
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import json
 import math
@@ -47,7 +53,8 @@ import numpy as np
 import torch
 
 from .data import SAMPLES_DIR, LegauDataset
-from .files import atomic_write, read_tagged
+from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
+from .files import atomic_write, folder_lock, read_tagged
 from .losses import (
     RENDERED_TERMS,
     LossWeights,
@@ -100,7 +107,7 @@ class TrainConfig:
     def model_config(self, feature_dim: int | None = None) -> Config:
         """The model Config: the preset, then `model` overrides, with the encoder file and PCA width."""
         if self.config not in PRESETS:
-            raise ValueError(f"unknown model preset {self.config!r}; choose one of {', '.join(PRESETS)}")
+            raise BadInput(f"unknown model preset {self.config!r}; choose one of {', '.join(PRESETS)}")
         kw = dict(self.model)
         kw.setdefault("image_encoder", self.encoder)
         if feature_dim is not None:
@@ -145,7 +152,7 @@ def _config_from_dict(cls, d: dict, what: str, path):
     known = {f.name for f in fields(cls)}
     unknown = sorted(set(d) - known)
     if unknown:
-        raise RuntimeError(
+        raise BadFile(
             f"{path}: its {what} has fields {unknown} that this code's {cls.__name__} does not know: it was "
             "written by another version of legau_min; retrain it or use the matching code"
         )
@@ -195,7 +202,7 @@ def read_checkpoint(path) -> dict:
     blob = read_tagged(path, CKPT_FORMAT, CKPT_VERSION, "checkpoint", fix)
     for key in ("model_config", "state_dict", "step"):
         if key not in blob:
-            raise RuntimeError(f"{path} lacks '{key}': an incomplete checkpoint")
+            raise BadFile(f"{path} lacks '{key}': an incomplete checkpoint")
     return blob
 
 
@@ -214,7 +221,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
         diff = [k for k in mine if k != "mean_sizes" and _norm(mine[k]) != _norm(theirs[k])]
         if diff:
             detail = ", ".join(f"{k}: file {theirs[k]!r} vs requested {mine[k]!r}" for k in diff)
-            raise ValueError(f"{path} was trained with another model config ({detail}); use a new --out")
+            raise BadInput(f"{path} was trained with another model config ({detail}); use a new --out")
     enc = None
     if blob.get("encoder_config") is not None:
         enc = freeze(ConvEncoder(_config_from_dict(EncoderConfig, blob["encoder_config"], "encoder config", path)))
@@ -222,7 +229,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
     try:
         model.load_state_dict(blob["state_dict"])
     except RuntimeError as e:
-        raise RuntimeError(
+        raise BadFile(
             f"{path}: its weights do not fit the model its config describes (written by another version of "
             f"model.py?); retrain it. Details: {str(e)[:400]}"
         ) from e
@@ -270,7 +277,11 @@ class TrainData:
     def _cached(self, name: str, make, write: bool, chunk: int) -> np.ndarray:
         path = self.ds.root / name
         if path.exists():
-            return np.load(path, mmap_mode="r")
+            try:
+                return np.load(path, mmap_mode="r")
+            except (ValueError, OSError, EOFError) as e:  # truncated ("mmap length is greater than file size")
+                raise BadFile(f"cannot read the feature cache {path} (truncated or corrupt: {e}); delete it, it is "
+                              "rebuilt on the next run") from e  # fmt: skip
         arr = make(chunk)
         if write:
             try:
@@ -571,15 +582,46 @@ class _Interrupt:
         return False
 
 
+RUN_FILES = ("last.pt", "best.pt", "log.jsonl", "curves.png")
+"""What a run writes into its folder: a folder holding any of them holds a run."""
+
+
+def claim_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
+    """Make `out` ready for a new run: refuse (UserError) if it holds one, unless resuming or overwriting.
+
+    overwrite removes the old run's files first, so no stale best.pt or log survives beside the new run.
+    """
+    if resume:
+        return
+    present = [name for name in RUN_FILES if (out / name).exists()]
+    if present and not overwrite:
+        raise UserError(f"{out} already holds a run ({', '.join(present)}): continue it with --resume, replace it "
+                        "with --overwrite, or choose another --out")  # fmt: skip
+    for name in present:
+        (out / name).unlink()
+
+
 def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | None = None,
-          val: TrainData | None = None, callback=None) -> dict:  # fmt: skip
-    """Train per `tc` into tc.out; returns {"step", "elapsed_s", "last", "interrupted", "val", "model"}.
+          val: TrainData | None = None, callback=None, overwrite: bool = True) -> dict:  # fmt: skip
+    """Train per `tc` into tc.out; returns {"step", "elapsed_s", "last", "interrupted", "budget_stop", "val",
+    "model"}.
 
     resume: continue from tc.out/last.pt exactly (same weights as an uninterrupted run with the same config).
-    data, val: prebuilt TrainData of the training and held-out splits (default: built from tc.data; with
-    tc.val_samples = 0 no validation runs). callback(step, result) runs after every step; raising
-    KeyboardInterrupt in it stops the run like Ctrl-C (a checkpoint is saved).
+    overwrite: when not resuming, replace a run already in tc.out (False: refuse with a UserError; the command
+    line's default). The folder is locked for the whole call (files.folder_lock): a second train on the same
+    folder is refused. data, val: prebuilt TrainData of the training and held-out splits (default: built from
+    tc.data; with tc.val_samples = 0 no validation runs). callback(step, result) runs after every step; raising
+    KeyboardInterrupt in it stops the run like Ctrl-C (a checkpoint is saved). tc.max_minutes is the budget of
+    this call (not of the run across resumes): reaching it saves, validates and returns with budget_stop True.
     """
+    out = Path(tc.out)
+    with folder_lock(out):
+        claim_run_folder(out, resume, overwrite)
+        return _train(tc, resume, log, data, val, callback)
+
+
+def _train(tc: TrainConfig, resume: bool, log, data, val, callback) -> dict:
+    """The body of `train`, run while holding the folder's lock."""
     from tqdm.auto import tqdm
 
     from .encoder import load_feature_pca, load_image_encoder
@@ -605,11 +647,11 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
     start, elapsed, best_score = 0, 0.0, -1.0
     if resume:
         if not last.exists():
-            raise FileNotFoundError(f"--resume: no {last} to resume from; drop --resume to start a new run")
+            raise MissingFile(f"--resume: no {last} to resume from; drop --resume to start a new run")
         model, blob = load_checkpoint(last, expect_config=cfg)
         opt = make_optimizer(model, tc)
         if blob.get("optimizer") is None:
-            raise RuntimeError(f"{last} has no optimiser state (an exported model?): cannot resume exactly")
+            raise BadFile(f"{last} has no optimiser state (an exported model?): cannot resume exactly")
         opt.load_state_dict(blob["optimizer"])
         start, elapsed, best_score = blob["step"], blob.get("elapsed_s", 0.0), blob.get("best_score", -1.0)
         kept = [r for r in read_log(log_path) if r.get("step", 0) <= start]
@@ -638,7 +680,8 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
             save(best, step)
         return m
 
-    step, interrupted, m, warned_at, ever_opaque = start, False, None, [], False
+    step, interrupted, budget_stop, m, warned_at, ever_opaque = start, False, False, None, [], False
+    session = 0.0  # training seconds of this call: what --max-minutes limits (elapsed also counts earlier calls)
     bar = tqdm(total=tc.steps, initial=start, disable=not tc.progress, dynamic_ncols=True, file=sys.stdout)
     t_prev = time.perf_counter()
     with _Interrupt():
@@ -648,6 +691,7 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
                 step += 1
                 now = time.perf_counter()
                 elapsed += now - t_prev
+                session += now - t_prev
                 t_prev = now
                 if step % tc.log_every == 0 or step == tc.steps:
                     _append_jsonl(log_path, {"kind": "train", "step": step, "elapsed_s": round(elapsed, 2), **res})
@@ -665,9 +709,9 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
                     _append_jsonl(log_path, {"kind": "warning", "step": step, "message": msg})
                 if callback is not None:
                     callback(step, res)
-                if tc.max_minutes and elapsed > 60 * tc.max_minutes and step < tc.steps:
-                    log(f"\ntime budget of {tc.max_minutes} min reached at step {step}: stopping")
-                    raise KeyboardInterrupt
+                if tc.max_minutes and session > 60 * tc.max_minutes and step < tc.steps:
+                    budget_stop = True  # not an interruption: save, validate and export as at the end
+                    break
                 if step % tc.ckpt_every == 0:
                     save(last, step)
                 if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
@@ -677,13 +721,17 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
             interrupted = True
             log(f"\ninterrupted at step {step}: saving {last}")
     bar.close()
+    if budget_stop:
+        log(f"\nstopped at the time budget ({tc.max_minutes} min of this call) at step {step} of {tc.steps}; "
+            "--resume continues")  # fmt: skip
     save(last, step)
     if not interrupted:
         m = run_val(step)
     plot_training_curves(read_log(log_path), out / "curves.png")
-    log(f"{'stopped' if interrupted else 'done'}: step {step}, {elapsed:.0f} s of training; wrote {last}, "
-        f"{out / 'curves.png'}")  # fmt: skip
-    return {"step": step, "elapsed_s": elapsed, "last": str(last), "interrupted": interrupted, "val": m, "model": model}
+    what = "interrupted" if interrupted else "stopped at the time budget" if budget_stop else "done"
+    log(f"{what}: step {step}, {elapsed:.0f} s of training; wrote {last}, {out / 'curves.png'}")
+    return {"step": step, "elapsed_s": elapsed, "last": str(last), "interrupted": interrupted,
+            "budget_stop": budget_stop, "val": m, "model": model}  # fmt: skip
 
 
 def export_model(src, dst) -> None:
@@ -702,19 +750,25 @@ def export_model(src, dst) -> None:
         torch.save(blob, f)
 
 
-def _add_train_args(ap, d: TrainConfig):
+def _add_train_args(ap, d: TrainConfig, bench: bool = False):
     ap.add_argument("--config", default=d.config, choices=list(PRESETS), help="model preset (default %(default)s)")
-    ap.add_argument("--data", default=d.data, help="dataset root with train/ and val/ (default: data_samples)")
-    ap.add_argument("--encoder", default=d.encoder, help="image encoder file (default: the shipped one)")
-    ap.add_argument("--steps", type=int, default=d.steps, help="optimiser steps (default %(default)s)")
+    ap.add_argument("--data", default=d.data,
+                    help="dataset root with train/ and val/ (default: data_samples/legau_samples)")  # fmt: skip
+    ap.add_argument("--encoder", default=d.encoder,
+                    help="image encoder file (default: the shipped data_samples/image_encoder.pt)")  # fmt: skip
+    steps_help = ("the run length the learning-rate schedule assumes (bench-train times --repeats steps; "
+                  "default %(default)s)") if bench else "optimiser steps (default %(default)s)"  # fmt: skip
+    ap.add_argument("--steps", type=int, default=d.steps, help=steps_help)
     ap.add_argument("--batch-size", type=int, default=d.batch_size, help="samples per step (default %(default)s)")
     ap.add_argument("--lr", type=float, default=d.lr, help="peak learning rate (default %(default)s)")
     ap.add_argument("--warmup", type=int, default=d.warmup, help="warm-up steps (default %(default)s)")
-    ap.add_argument("--seed", type=int, default=d.seed)
+    ap.add_argument("--seed", type=int, default=d.seed,
+                    help="seed of the initialisation and of every step's choices (default %(default)s)")  # fmt: skip
     ap.add_argument("--threads", type=int, default=d.threads, help="torch threads (default %(default)s)")
     ap.add_argument("--render-objects", type=int, default=d.render_objects,
                     help="samples per batch splatted for the rendered losses (default %(default)s)")  # fmt: skip
-    ap.add_argument("--render-views", type=int, default=d.render_views, help="views per splatted sample")
+    ap.add_argument("--render-views", type=int, default=d.render_views,
+                    help="supervision views per splatted sample (default %(default)s)")  # fmt: skip
     ap.add_argument("--model", default="{}", help="JSON overrides of the preset, e.g. '{\"width\": 96}'")
     ap.add_argument("--paper-weights", action="store_true",
                     help="the paper's loss weights and plain sum (LossWeights.paper()) with one global clip")  # fmt: skip
@@ -725,18 +779,21 @@ def _json_arg(text: str, flag: str, what: str) -> dict:
     try:
         d = json.loads(text)
     except json.JSONDecodeError as e:
-        raise SystemExit(f"{flag} must be a JSON object of {what} fields, got {text!r}: {e}") from e
+        raise BadInput(f"{flag} must be a JSON object of {what} fields, got {text!r}: {e}") from e
     if not isinstance(d, dict):
-        raise SystemExit(f"{flag} must be a JSON object of {what} fields, got {text!r}")
+        raise BadInput(f"{flag} must be a JSON object of {what} fields, got {text!r}")
     return d
 
 
 def _tc_from_args(a, **kw) -> TrainConfig:
+    for option, least in (("steps", 1), ("batch_size", 1), ("warmup", 0), ("threads", 1), ("render_objects", 0),
+                          ("render_views", 1)):  # fmt: skip
+        check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
     overrides = _json_arg(a.model, "--model", "Config")
     w = _json_arg(a.weights, "--weights", "LossWeights")
     known = {f.name for f in fields(LossWeights)}
     if set(w) - known:
-        raise SystemExit(f"--weights: unknown LossWeights fields {sorted(set(w) - known)}; known: {sorted(known)}")
+        raise BadInput(f"--weights: unknown LossWeights fields {sorted(set(w) - known)}; known: {sorted(known)}")
     weights = LossWeights.paper(**w) if a.paper_weights else LossWeights(**w)
     return TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
                        lr=a.lr, warmup=a.warmup, seed=a.seed, threads=a.threads, render_objects=a.render_objects,
@@ -747,24 +804,37 @@ def _tc_from_args(a, **kw) -> TrainConfig:
 def main(argv=None) -> int:
     """`python -m legau_min train`: train LEGAU with progress, log, validation and checkpoints."""
     d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m legau_min train", description=main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min train", description=main.__doc__)
     _add_train_args(ap, d)
     ap.add_argument("--out", default=d.out, help="run folder (default %(default)s)")
     ap.add_argument("--resume", action="store_true", help="continue exactly from OUT/last.pt")
-    ap.add_argument("--val-every", type=int, default=d.val_every, help="steps between validations")
-    ap.add_argument("--val-samples", type=int, default=d.val_samples, help="held-out samples per validation")
-    ap.add_argument("--ckpt-every", type=int, default=d.ckpt_every, help="steps between last.pt writes")
-    ap.add_argument("--log-every", type=int, default=d.log_every, help="steps between log lines")
-    ap.add_argument(
-        "--max-minutes", type=float, default=d.max_minutes, help="stop and save after this much training time"
-    )
+    ap.add_argument("--overwrite", action="store_true",
+                    help="replace the run already in OUT (its last.pt, best.pt, log and curves); without it (or "
+                         "--resume) a folder holding a run is refused")  # fmt: skip
+    ap.add_argument("--val-every", type=int, default=d.val_every,
+                    help="steps between validations (default %(default)s; 0: only at the end)")  # fmt: skip
+    ap.add_argument("--val-samples", type=int, default=d.val_samples,
+                    help="held-out samples per validation (default %(default)s; 0: none)")  # fmt: skip
+    ap.add_argument("--ckpt-every", type=int, default=d.ckpt_every,
+                    help="steps between last.pt writes (default %(default)s)")  # fmt: skip
+    ap.add_argument("--log-every", type=int, default=d.log_every, help="steps between log lines (default %(default)s)")
+    ap.add_argument("--max-minutes", type=float, default=d.max_minutes,
+                    help="training-time budget of this invocation in minutes (a --resume gets its own): stop, save, "
+                         "validate and --export, exit 0 (default 0: none)")  # fmt: skip
     ap.add_argument("--no-cache", action="store_true", help="do not write feature caches beside the dataset")
     ap.add_argument("--no-progress", action="store_true", help="no progress bar")
     ap.add_argument("--export", default=None, help="after training, copy last.pt without optimiser state here")
     a = ap.parse_args(argv)
+    if a.resume and a.overwrite:
+        raise BadInput("--resume and --overwrite contradict each other: --resume continues the run in OUT, "
+                       "--overwrite replaces it; give one")  # fmt: skip
+    for option, least in (("val_every", 0), ("val_samples", 0), ("ckpt_every", 1), ("log_every", 1)):
+        check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
+    if not a.max_minutes >= 0:
+        raise BadInput(f"--max-minutes must be >= 0 (0: no budget), got {a.max_minutes}")
     tc = _tc_from_args(a, out=a.out, val_every=a.val_every, val_samples=a.val_samples, ckpt_every=a.ckpt_every,
                        log_every=a.log_every, max_minutes=a.max_minutes, cache=not a.no_cache, progress=not a.no_progress)  # fmt: skip
-    r = train(tc, resume=a.resume)
+    r = train(tc, resume=a.resume, overwrite=a.overwrite)
     if a.export and not r["interrupted"]:
         export_model(r["last"], a.export)
         print(f"exported {r['last']} to {a.export}")
@@ -839,15 +909,16 @@ def bench_main(argv=None) -> int:
     """`python -m legau_min bench-train`: median time of a whole training step and its phases, or (--grad-shares)
     each loss term's share of the loss and of the gradient in the shared trunk."""
     d = TrainConfig()
-    ap = argparse.ArgumentParser(prog="python -m legau_min bench-train", description=bench_main.__doc__)
-    _add_train_args(ap, d)
-    ap.add_argument("--repeats", type=int, default=7, help="timed steps (after 2 warm-up steps)")
+    ap = ArgumentParser(prog="python -m legau_min bench-train", description=bench_main.__doc__)
+    _add_train_args(ap, d, bench=True)
+    ap.add_argument("--repeats", type=int, default=7, help="timed steps, after 2 warm-up steps (default %(default)s)")
     ap.add_argument("--grad-shares", action="store_true",
                     help="print each term's share of the loss and of the trunk's gradient norm (over --repeats batches)")  # fmt: skip
     ap.add_argument("--checkpoint", default=None, help="start from this model's weights (e.g. the shipped one)")
     a = ap.parse_args(argv)
     from .encoder import load_feature_pca, load_image_encoder
 
+    check_int(a.repeats, "--repeats", 1)
     tc = _tc_from_args(a, out="/dev/null", progress=False)
     torch.set_num_threads(tc.threads)
     encoder, pca = load_image_encoder(tc.encoder), load_feature_pca(tc.encoder)

@@ -282,7 +282,7 @@ def test_grad_shares_equal_per_term_backward(tmp_path, enc, data):
         g = _trunk_grads(model, factor * t[name])
         want = float(torch.sqrt(sum((x.double() ** 2).sum() for x in g if x is not None)))
         assert r["grad"][name] == pytest.approx(want, rel=1e-6)
-        assert r["loss"][name] == pytest.approx(factor * float(t[name]), rel=1e-6)
+        assert r["loss"][name] == pytest.approx(factor * float(t[name].detach()), rel=1e-6)
     assert all(p.grad is None for p in model.parameters())  # it measures; it leaves no gradient behind
 
 

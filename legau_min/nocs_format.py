@@ -1,0 +1,412 @@
+"""The NOCS dataset layout (CAMERA / REAL275), both ways: `python -m legau_min export-nocs` writes it, and
+`python -m legau_min eval --nocs-dir` scores a checkpoint on it.
+
+The layout, as NOCS's own loader reads it (hughw19/NOCS_CVPR2019 `dataset.py`: load_depth, process_data,
+load_mask; GUIDE section 10), one frame = five files with a common prefix XXXX:
+- `XXXX_color.png`   uint8 RGB.
+- `XXXX_depth.png`   millimetres: REAL275 writes uint16 single channel (what we write); CAMERA writes 3 channels
+                     that the loader decodes as channel 1 x 256 + channel 2 of cv2's BGR order, i.e. G x 256 + R.
+- `XXXX_mask.png`    instance ids; 255 = background.
+- `XXXX_coord.png`   the NOCS map. The loader reads BGR, reorders to RGB, divides by 255 and sets z = 1 - z: so
+                     the file holds (x, y, 1 - z) x 255 in RGB order, and we write it so.
+- `XXXX_meta.txt`    one line per instance: `instance_id class_id model` (REAL275) or `instance_id class_id
+                     synset model` (CAMERA). Class 0 is a distractor (skipped); 1-6 follow NOCS's synset order.
+Beside them this project writes `XXXX_pose.json`: {"K": 3 x 3 (OpenCV convention, pixel centres at integers),
+"instances": [{"instance_id", "class_id", "category", "R", "t", "size", "handle_visible" (mugs)}]}, the
+ground truth in this project's canonical frame (x_cam = R x + t, t the box centre in metres, size the box sides
+in metres; the coord maps are in the same frame: NOCS value = canonical coordinate / diagonal + 0.5).
+
+Frames of NOCS's own data have no pose file: the ground truth is then a similarity fit of the coord map to the
+depth (geometry.pose_from_nocs, RANSAC Umeyama), as NOCS derives its own. The fit's size only covers the visible
+part, so IoU is left out in that case. NOCS's object models come from ShapeNet (CAMERA) and its own scans
+(REAL275); their canonical frame agrees with ours on y up for the round categories (NOCS scores bottle, bowl and
+can as symmetric about y: utils.compute_RT_degree_cm_symmetry), but where the mug handle, the camera lens and the
+laptop hinge point in NOCS's frame could not be established from public sources here: `NOCS_TO_OURS` is the
+identity for them, and their rotation errors on NOCS's own data are reported with that caveat (README).
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+from .categories import CATEGORY_NAMES, get_category, sample_symmetry
+from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
+from .files import atomic_write
+
+CLASS_IDS = {"bottle": 1, "bowl": 2, "camera": 3, "can": 4, "laptop": 5, "mug": 6}  # NOCS's synset order
+CLASS_NAMES = {v: k for k, v in CLASS_IDS.items()}
+CAMERA_INTRINSICS = (577.5, 577.5, 319.5, 239.5)  # NOCS CAMERA, OpenCV convention (pixel centres at integers)
+REAL275_INTRINSICS = (591.0125, 590.16775, 322.525, 244.11084)
+NOCS_TO_OURS = {c: np.eye(3) for c in CATEGORY_NAMES}
+"""Rotation taking NOCS's canonical frame of a category to ours (x_ours = C x_nocs). Identity: y up agrees for the
+round categories (NOCS's symmetry axis); for mug, camera and laptop NOCS's front could not be established."""
+FRONT_ESTABLISHED = {"bottle": True, "bowl": True, "can": True, "camera": False, "laptop": False, "mug": False}
+MIN_PIXELS = 40  # an instance with fewer visible pixels is left out (the dataset's min_visible)
+
+# --- encoding one frame --------------------------------------------------------------------------------------
+
+
+def encode_coord(nocs: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """NOCS (H, W, 3) in [0, 1] -> the coord.png array (H, W, 3) uint8: (x, y, 1 - z) x 255 (0 outside the mask)."""
+    c = np.clip(nocs, 0, 1).copy()
+    c[..., 2] = 1 - c[..., 2]  # NOCS's loader undoes this flip
+    return np.where(mask[..., None], np.round(c * 255), 0).astype(np.uint8)
+
+
+def decode_coord(png: np.ndarray) -> np.ndarray:
+    """The coord.png array (H, W, 3) (RGB file order) -> NOCS (H, W, 3) float in [0, 1], as NOCS's loader does."""
+    c = np.asarray(png)[..., :3].astype(np.float64) / 255
+    c[..., 2] = 1 - c[..., 2]
+    return c
+
+
+def decode_depth(png: np.ndarray) -> np.ndarray:
+    """depth.png -> metres (H, W): single channel millimetres, or CAMERA's 3 channels G x 256 + R millimetres."""
+    d = np.asarray(png)
+    if d.ndim == 3:
+        d = d[..., 1].astype(np.float64) * 256 + d[..., 0]
+    return d.astype(np.float64) / 1000
+
+
+def read_meta(path) -> list[dict]:
+    """meta.txt -> [{"instance_id", "class_id", "model", "synset"}] (3 fields: REAL275, synset None; 4: CAMERA)."""
+    out = []
+    for n, line in enumerate(Path(path).read_text().splitlines(), 1):
+        words = line.split()
+        if not words:
+            continue
+        if len(words) not in (3, 4) or not (words[0].isdigit() and words[1].isdigit()):
+            raise BadFile(f"{path} line {n}: expected `instance_id class_id model` (REAL275) or `instance_id "
+                          f"class_id synset model` (CAMERA), got {line!r}")  # fmt: skip
+        out.append({"instance_id": int(words[0]), "class_id": int(words[1]), "model": words[-1],
+                    "synset": words[2] if len(words) == 4 else None})  # fmt: skip
+    return out
+
+
+def _write_png(path: Path, img: np.ndarray) -> None:
+    import imageio.v3 as iio  # skimage's own image writer (a dependency of scikit-image), writes uint16 PNGs as such
+
+    with atomic_write(path) as f:
+        iio.imwrite(f, img, extension=".png")
+
+
+def _read_png(path: Path) -> np.ndarray:
+    from skimage.io import imread
+
+    try:
+        return np.asarray(imread(path))
+    except Exception as e:  # noqa: BLE001 (any reader failure: a damaged or foreign file)
+        raise BadFile(f"cannot read {path} as a PNG ({type(e).__name__}); re-export or re-download it") from e
+
+
+# --- export-nocs: rendering frames ----------------------------------------------------------------------------
+
+
+def render_frame(objects: list[dict], K: np.ndarray, rng, width: int = 640, height: int = 480) -> dict:
+    """Render objects into one frame with a z-buffer -> {"rgb" uint8, "depth" metres, "ids" uint8, "nocs", "instances"}.
+
+    objects: [{"mesh" (canonical, diagonal 1), "category", "model", "diag" (metres), "R", "t"}]; K: (3, 3) in this
+    project's convention. Instance ids are 1, 2, ... in the order given; an object with fewer than MIN_PIXELS
+    visible pixels is left out of the frame's instances (its pixels stay, as a distractor's would).
+    """
+    from .data import _background
+    from .render import render_mesh
+
+    depth = np.zeros((height, width))
+    ids = np.full((height, width), 255, np.uint8)
+    rgb = _background(rng, height, width)
+    nocs = np.zeros((height, width, 3))
+    face = np.full((height, width), -1, np.int64)
+    for k, o in enumerate(objects, 1):
+        r = render_mesh(o["mesh"], o["R"], o["t"], K, width, height, scale=o["diag"])
+        near = r["mask"] & ((depth == 0) | (r["depth"] < depth))  # this object is in front
+        depth[near], ids[near], rgb[near], nocs[near], face[near] = r["depth"][near], k, r["rgb"][near], \
+            r["nocs"][near], r["face"][near]  # fmt: skip
+    instances = []
+    for k, o in enumerate(objects, 1):
+        visible = ids == k
+        if visible.sum() < MIN_PIXELS:
+            continue
+        rec = {"instance_id": k, "class_id": CLASS_IDS[o["category"]], "category": o["category"], "model": o["model"],
+               "R": np.asarray(o["R"]).tolist(), "t": np.asarray(o["t"]).tolist(),
+               "size": (o["mesh"].extents * o["diag"]).tolist()}  # fmt: skip
+        names = list(o["mesh"].metadata.get("part_names", []))
+        if o["category"] == "mug" and "handle" in names:
+            handle = np.asarray(o["mesh"].metadata["face_part"]) == names.index("handle")
+            rec["handle_visible"] = bool(handle[face[visible]].sum() >= 3)
+        instances.append(rec)
+    return {"rgb": np.round(rgb * 255).astype(np.uint8), "depth": depth, "ids": ids, "nocs": nocs,
+            "instances": instances}  # fmt: skip
+
+
+def place_objects(meshes: list, rng, K: np.ndarray, width: int = 640, height: int = 480) -> list[dict]:
+    """Tabletop poses for the given [(mesh, category, model, diag)], spread left to right across the frame."""
+    from .data import DataConfig, _tabletop_rotation
+
+    cfg, n, out = DataConfig(), len(meshes), []
+    for k, (mesh, category, model, diag) in enumerate(meshes):
+        u = width * (0.15 + 0.7 * (k + rng.uniform(0.35, 0.65)) / n)
+        v = height * rng.uniform(0.35, 0.65)
+        dist = rng.uniform(0.55, 0.9)
+        t = np.array([(u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1], 1.0]) * dist
+        out.append({"mesh": mesh, "category": category, "model": model, "diag": diag, "R": _tabletop_rotation(rng, cfg),
+                    "t": t})  # fmt: skip
+    return out
+
+
+def write_frame(out: Path, prefix: str, frame: dict, K_opencv: np.ndarray) -> None:
+    """The five NOCS files of one frame plus its pose file, each written atomically."""
+    mask = frame["ids"] != 255
+    _write_png(out / f"{prefix}_color.png", frame["rgb"])
+    _write_png(out / f"{prefix}_depth.png", np.round(frame["depth"] * 1000).clip(0, 65535).astype(np.uint16))
+    _write_png(out / f"{prefix}_mask.png", frame["ids"])
+    _write_png(out / f"{prefix}_coord.png", encode_coord(frame["nocs"], mask))
+    with atomic_write(out / f"{prefix}_meta.txt", "w") as f:
+        f.write("".join(f"{i['instance_id']} {i['class_id']} {i['model']}\n" for i in frame["instances"]))
+    with atomic_write(out / f"{prefix}_pose.json", "w") as f:
+        json.dump({"K": np.asarray(K_opencv).tolist(), "instances": frame["instances"]}, f, indent=1)
+
+
+def export_nocs(out, n_frames: int = 10, categories=None, objects_per_frame: int = 2, seed: int = 0,
+                intrinsics=CAMERA_INTRINSICS, meshes=None, category: str | None = None, up: str = "z",
+                front: str = "y", size: float | None = None, width: int = 640, height: int = 480) -> int:  # fmt: skip
+    """Write n_frames frames in the NOCS layout to `out` (frames 0000, 0001, ...); returns the instances written.
+
+    Objects: the procedural categories (cycled through `categories`, held-out test shape seeds 2,000,000 + i, so
+    a model never trained on them) or the mesh files `meshes` (all of `category`, loaded with `up`/`front` as
+    `eval --meshes` does). Diagonal: `size` metres, or uniform in the category's range. intrinsics: fx, fy, cx,
+    cy in the OpenCV convention (converted to this project's for rendering; the pose file keeps OpenCV's).
+    """
+    from .data import instance_seed
+    from .geometry import intrinsics as make_K
+    from .predict import opencv_to_ours
+    from .shapes import load_mesh, make_object
+
+    check_int(n_frames, "--frames", 1)
+    check_int(objects_per_frame, "--objects-per-frame", 1)
+    check_int(seed, "--seed", 0)
+    categories = list(categories or CATEGORY_NAMES)
+    for c in categories + ([category] if category else []):
+        if c not in CLASS_IDS:
+            raise BadInput(f"unknown category {c!r}; the NOCS classes are {', '.join(CLASS_IDS)}")
+    if size is not None and not size > 0:
+        raise BadInput(f"--size is a bounding-box diagonal in metres (> 0), got {size}")
+    pool = []  # (mesh, category, model name)
+    if meshes:
+        if category is None:
+            raise BadInput("--meshes needs --category NAME (the category of every mesh)")
+        try:
+            pool = [(load_mesh(p, category, up=up, front=front), category, Path(p).stem) for p in meshes]
+        except ValueError as e:  # an unreadable file, bad --up/--front
+            raise BadInput(f"--meshes: {e}") from e
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    K_cv = make_K(*intrinsics)
+    K = opencv_to_ours(K_cv)
+    rng = np.random.default_rng([seed, 10])
+    n_inst, counters = 0, {}
+    for f in range(n_frames):
+        chosen = []
+        for k in range(objects_per_frame):
+            if pool:
+                mesh, cat, name = pool[(f * objects_per_frame + k) % len(pool)]
+            else:
+                cat = categories[(f * objects_per_frame + k) % len(categories)]
+                j = counters[cat] = counters.get(cat, -1) + 1
+                s = instance_seed(j, "test")
+                mesh, name = make_object(cat, s), f"legau_{cat}_{s}"
+            lo, hi = get_category(cat).diag_range
+            chosen.append((mesh, cat, name, size if size else float(rng.uniform(lo, hi))))
+        frame = render_frame(place_objects(chosen, rng, K, width, height), K, rng, width, height)
+        write_frame(out, f"{f:04d}", frame, K_cv)
+        n_inst += len(frame["instances"])
+    return n_inst
+
+
+# --- eval --nocs-dir: reading frames --------------------------------------------------------------------------
+
+
+def find_frames(root) -> list[Path]:
+    """Every frame prefix (path without `_color.png`) under `root`, sorted."""
+    root = Path(root)
+    if not root.is_dir():
+        raise MissingFile(f"--nocs-dir: no folder {root}")
+    frames = sorted(p.with_name(p.name[: -len("_color.png")]) for p in root.rglob("*_color.png"))
+    if not frames:
+        raise MissingFile(f"--nocs-dir: no XXXX_color.png frames under {root} (the NOCS layout: XXXX_color.png, "
+                          "_depth.png, _mask.png, _coord.png, _meta.txt)")  # fmt: skip
+    return frames
+
+
+def read_frame(prefix: Path, intrinsics=None) -> dict:
+    """One frame -> {"rgb", "depth" metres, "ids", "nocs" or None, "K" (OpenCV), "instances"}.
+
+    instances: the meta lines of a known class (1-6) whose id is in the mask, each with its ground truth: from
+    the pose file when there is one ("gt_from": "pose file"), else from the coord map fitted to the depth
+    ("coord fit", size None: a partial view's fit underestimates it). intrinsics: fx, fy, cx, cy (OpenCV) when
+    there is no pose file (default NOCS CAMERA's).
+    """
+    from .geometry import intrinsics as make_K
+    from .geometry import pose_from_nocs
+    from .predict import opencv_to_ours
+
+    prefix = Path(prefix)
+    paths = {k: Path(f"{prefix}_{k}") for k in ("color.png", "depth.png", "mask.png", "coord.png", "meta.txt",
+                                                 "pose.json")}  # fmt: skip
+    for k in ("depth.png", "mask.png", "meta.txt"):
+        if not paths[k].exists():
+            raise MissingFile(f"{prefix.name}: no {paths[k]} beside {paths['color.png'].name}")
+    rgb = _read_png(paths["color.png"])[..., :3]
+    depth = decode_depth(_read_png(paths["depth.png"]))
+    ids = _read_png(paths["mask.png"])
+    ids = ids[..., 0] if ids.ndim == 3 else ids  # NOCS's loader reads one channel of a 3-channel mask
+    nocs = decode_coord(_read_png(paths["coord.png"])) if paths["coord.png"].exists() else None
+    pose = None
+    if paths["pose.json"].exists():
+        try:
+            pose = json.loads(paths["pose.json"].read_text())
+            K = np.asarray(pose["K"], dtype=np.float64)
+            by_id = {int(i["instance_id"]): i for i in pose["instances"]}
+        except (ValueError, KeyError, TypeError) as e:
+            raise BadFile(f"cannot read {paths['pose.json']}: {type(e).__name__}: {e}; re-export it") from e
+    else:
+        K = make_K(*(intrinsics or CAMERA_INTRINSICS))
+    Ko = opencv_to_ours(K)
+    present = set(np.unique(ids).tolist()) - {255}
+    instances = []
+    for m in read_meta(paths["meta.txt"]):
+        cat = CLASS_NAMES.get(m["class_id"])
+        if cat is None or m["instance_id"] not in present:  # class 0: a distractor; or not visible
+            continue
+        inst = {"instance_id": m["instance_id"], "category": cat, "model": m["model"], "handle_visible": True}
+        if pose is not None:
+            g = by_id.get(m["instance_id"])
+            if g is None:
+                raise BadFile(f"{paths['pose.json']} has no instance {m['instance_id']} of {paths['meta.txt']}")
+            inst.update(R=np.asarray(g["R"]), t=np.asarray(g["t"]), size=np.asarray(g["size"]), gt_from="pose file",
+                        handle_visible=bool(g.get("handle_visible", True)))  # fmt: skip
+        elif nocs is not None:
+            sel = (ids == m["instance_id"]) & (depth > 0)
+            if sel.sum() < MIN_PIXELS:
+                continue
+            rows, cols = np.nonzero(sel)
+            z = depth[rows, cols]
+            pts = np.stack([(cols + 0.5 - Ko[0, 2]) / Ko[0, 0] * z, (rows + 0.5 - Ko[1, 2]) / Ko[1, 1] * z, z], 1)
+            R, t, _, _, _ = pose_from_nocs(nocs[rows, cols], pts, seed=0)
+            C = NOCS_TO_OURS[cat]  # x_cam = R x_nocs + t = (R C^T) x_ours + t
+            inst.update(R=np.asarray(R) @ C.T, t=np.asarray(t), size=None, gt_from="coord fit")
+        else:
+            raise MissingFile(f"{prefix.name}: neither {paths['pose.json'].name} nor {paths['coord.png'].name}: no "
+                              "ground truth to score against")  # fmt: skip
+        instances.append(inst)
+    return {"rgb": rgb, "depth": depth, "ids": ids, "nocs": nocs, "K": K, "instances": instances}
+
+
+def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, seed: int = 0, log=print) -> dict:
+    """Score `model` on every known-category instance of the NOCS-layout frames under `root`.
+
+    Each instance is cropped from its mask and predicted by predict.predict_frame. Returns summarise's
+    {"overall", "per_category"} plus "per_sample" and "meta" {"frames", "instances", "gt_from", "iou"}; without
+    pose files (ground truth from the coord fit) the IoU metrics are left out.
+    """
+    from .evaluate import summarise
+    from .metrics import iou_3d, rotation_error_deg, translation_error_cm
+    from .predict import predict_frame
+
+    frames = find_frames(root)
+    per = {k: [] for k in ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "R", "t", "size",
+                           "gt_R", "gt_t", "frame", "instance_id")}  # fmt: skip
+    has_size = True
+    for prefix in frames:
+        fr = read_frame(prefix, intrinsics)
+        for inst in fr["instances"]:
+            cat, sym = inst["category"], sample_symmetry(inst["category"], inst["handle_visible"])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # dropped depth pixels, off-axis objects: not the scores' business
+                p = predict_frame(model, fr["rgb"], fr["depth"], fr["ids"], fr["K"], cat, instance=inst["instance_id"],
+                                  pose_from=pose_from, seed=seed)  # fmt: skip
+            per["rot_deg"].append(float(rotation_error_deg(p.R[None], inst["R"][None], [sym])[0]))
+            per["trans_cm"].append(float(translation_error_cm(p.t[None], inst["t"][None])[0]))
+            if inst["size"] is None:
+                has_size = False
+                per["iou"].append(0.0)
+            else:
+                per["iou"].append(float(np.atleast_1d(iou_3d(p.R[None], p.t[None], p.size[None], inst["R"][None],
+                                                             inst["t"][None], inst["size"][None], sym=[sym]))[0]))  # fmt: skip
+            for k, v in (("category", cat), ("sym", sym), ("handle_visible", inst["handle_visible"]), ("R", p.R),
+                         ("t", p.t), ("size", p.size), ("gt_R", inst["R"]), ("gt_t", inst["t"]),
+                         ("frame", prefix.name), ("instance_id", inst["instance_id"])):  # fmt: skip
+                per[k].append(v)
+    if not per["category"]:
+        raise UserError(f"--nocs-dir: no instance of a known category ({', '.join(CLASS_IDS)}) in {root}")
+    per = {k: np.asarray(v) for k, v in per.items()}
+    res = summarise(per)
+    if not has_size:  # a coord fit sees only the visible part: its size, and so any IoU, would be wrong
+        for m in [res["overall"], *res["per_category"].values()]:
+            for k in [k for k in m if "IoU" in k or k == "iou_mean"]:
+                del m[k]
+    gt_from = "pose files" if has_size else "coord-map fits (no pose files: IoU left out)"
+    unsure = sorted({c for c in per["category"].tolist() if not FRONT_ESTABLISHED[c]})
+    res["per_sample"] = per
+    res["meta"] = {"frames": len(frames), "instances": int(len(per["category"])), "gt_from": gt_from,
+                   "iou": has_size}  # fmt: skip
+    if not has_size and unsure:
+        res["meta"]["caveat"] = (f"{', '.join(unsure)}: NOCS's canonical front for these could not be established; "
+                                 "their rotation errors assume it equals this project's (README)")  # fmt: skip
+        log(f"note: {res['meta']['caveat']}")
+    return res
+
+
+# --- command line ----------------------------------------------------------------------------------------------
+
+
+def _four_floats(text: str, option: str) -> tuple:
+    try:
+        v = tuple(float(x) for x in text.split(","))
+    except ValueError:
+        v = ()
+    if len(v) != 4:
+        raise BadInput(f"{option} must be fx,fy,cx,cy in pixels (OpenCV convention), got {text!r}")
+    return v
+
+
+def export_main(argv=None) -> int:
+    """`python -m legau_min export-nocs`: write frames in the NOCS CAMERA / REAL275 layout (color, depth, mask,
+    coord, meta) plus the ground-truth poses (XXXX_pose.json), of procedural objects or your meshes."""
+    ap = ArgumentParser(prog="python -m legau_min export-nocs", description=export_main.__doc__)
+    ap.add_argument("--out", required=True, help="output folder (frames 0000_*, 0001_*, ...)")
+    ap.add_argument("--frames", type=int, default=10, help="frames to write (default %(default)s)")
+    ap.add_argument("--objects-per-frame", type=int, default=2, help="objects per frame (default %(default)s)")
+    ap.add_argument("--categories", nargs="+", default=list(CLASS_IDS),
+                    help="procedural categories, cycled (default: all six)")  # fmt: skip
+    ap.add_argument("--meshes", default=None, help="a folder of your mesh files to render instead (needs --category)")
+    ap.add_argument("--category", default=None, help="--meshes: the category of every mesh")
+    ap.add_argument("--up", default="z", help="--meshes: the file axis pointing up (default z; y for GLB/glTF)")
+    ap.add_argument("--front", default="y", help="--meshes: the file axis toward the category's front (default y)")
+    ap.add_argument(
+        "--size", type=float, default=None, help="bounding-box diagonal in metres (default: the category's range)"
+    )
+    ap.add_argument("--intrinsics", default=",".join(map(str, CAMERA_INTRINSICS)),
+                    help="fx,fy,cx,cy, OpenCV convention (default NOCS CAMERA's %(default)s)")  # fmt: skip
+    ap.add_argument("--width", type=int, default=640, help="frame width (default %(default)s)")
+    ap.add_argument("--height", type=int, default=480, help="frame height (default %(default)s)")
+    ap.add_argument("--seed", type=int, default=0, help="seed of poses, sizes and backgrounds (default %(default)s)")
+    a = ap.parse_args(argv)
+    paths = None
+    if a.meshes:
+        from .evaluate import MESH_EXTENSIONS
+
+        if not Path(a.meshes).is_dir():
+            raise MissingFile(f"--meshes: no folder {a.meshes}")
+        paths = sorted(p for p in Path(a.meshes).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+        if not paths:
+            raise MissingFile(f"--meshes: no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {a.meshes}")
+    n = export_nocs(a.out, a.frames, a.categories, a.objects_per_frame, a.seed,
+                    _four_floats(a.intrinsics, "--intrinsics"), paths, a.category, a.up, a.front, a.size, a.width,
+                    a.height)  # fmt: skip
+    print(f"wrote {a.frames} frames ({n} instances) to {a.out} in the NOCS layout (+ XXXX_pose.json)")
+    return 0
