@@ -17,18 +17,18 @@ baseline's geometry, and prints its error against the ground truth.
 
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
 import numpy as np
 
+from .errors import ArgumentParser
 from .files import atomic_write
 
 
 def main(argv=None) -> int:
     from .train import SHIPPED_CHECKPOINT
 
-    ap = argparse.ArgumentParser(prog="python -m legau_min demo", description=__doc__.split("\n\n")[0])
+    ap = ArgumentParser(prog="python -m legau_min demo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
     ap.add_argument("--data", default=None, help="dataset folder (default: the shipped data_samples/legau_samples)")
     ap.add_argument("--split", default="val", help="split to draw from (default: val, the held-out instances)")

@@ -15,7 +15,6 @@ The thread count is set with --threads (torch.set_num_threads) and printed with 
 
 from __future__ import annotations
 
-import argparse
 import json
 import os
 import resource
@@ -25,6 +24,7 @@ from types import SimpleNamespace
 
 import torch
 
+from .errors import ArgumentParser
 from .files import atomic_write
 from .model import LEGAU, Config
 
@@ -184,7 +184,7 @@ def print_report(r: dict) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m legau_min bench-model", description=__doc__.split("\n")[0])
+    ap = ArgumentParser(prog="python -m legau_min bench-model", description=__doc__.split("\n")[0])
     ap.add_argument("--presets", default="tiny,small", help="comma-separated presets (tiny, small, paper)")
     ap.add_argument("--batch", type=int, default=None, help="batch size for every preset (default: tiny 2, small 16)")
     ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2, the machine's cores)")

@@ -778,9 +778,9 @@ def load_mesh(path, category: str, up: str = "z", front: str = "y") -> trimesh.T
 
 def bench_main(argv: list[str] | None = None) -> int:
     """`python -m legau_min bench-shapes [--n N]`: median make_object time and face counts per category."""
-    import argparse
+    from .errors import ArgumentParser
 
-    ap = argparse.ArgumentParser(prog="python -m legau_min bench-shapes", description=bench_main.__doc__)
+    ap = ArgumentParser(prog="python -m legau_min bench-shapes", description=bench_main.__doc__)
     ap.add_argument("--n", type=int, default=50, help="instances (seeds 0..n-1) per category")
     args = ap.parse_args(argv)
     print(f"make_object, {args.n} seeds per category (single-threaded numpy + trimesh)")

@@ -957,10 +957,11 @@ def _peak_memory(n, res, channels, batch) -> float:
 
 def bench_main(argv=None) -> int:
     """`python -m legau_min bench-splat [--quick] [--threads 1 2] [--repeats 5] [--no-memory]`."""
-    import argparse
     import os as _os
 
-    p = argparse.ArgumentParser(prog="python -m legau_min bench-splat", description=bench_main.__doc__)
+    from .errors import ArgumentParser
+
+    p = ArgumentParser(prog="python -m legau_min bench-splat", description=bench_main.__doc__)
     p.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096, 16384], help="numbers of Gaussians")
     p.add_argument("--res", type=int, nargs="+", default=[64, 128], help="square image sides in pixels")
     p.add_argument("--channels", type=int, nargs="+", default=[3, 19], help="C: 3 = RGB, 19 = RGB + 16 features")

@@ -254,3 +254,10 @@ def test_ordinary_writes_read_back_as_the_arrays(tmp_path):
     rec = data.make_sample(mesh, "bowl", np.random.default_rng([0, 0, data.category_id("bowl"), 0, 1]), ds.cfg)
     for k in ("rgb", "depth", "mask", "pix", "K", "R"):
         assert np.array_equal(ds.record(1)[k], rec[k]), k
+
+
+@pytest.mark.parametrize("command", ["demo", "bench-model", "bench-shapes", "bench-splat", "make-text", "bench-train",
+                                     "train", "eval", "predict", "make-data", "export-nocs"])  # fmt: skip
+def test_every_command_answers_a_bad_option_in_one_line(capsys, command):
+    line = assert_user_error(capsys, f"python -m legau_min {command}", command, "--no-such-option")
+    assert "--no-such-option" in line or "required" in line  # the bad option, or a missing required one first
