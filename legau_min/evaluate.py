@@ -516,12 +516,7 @@ def main(argv=None) -> int:
         )
         res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from,
                        **m}  # fmt: skip
-        title = f"{Path(a.checkpoint).name} (step {blob['step']}), pose from {a.pose_from}, {where}"
-        print(format_tables(res, title))
-        if a.json:
-            write_results(res, a.json, title)
-            print(f"wrote {a.json} and {Path(a.json).with_suffix('.md')}")
-        return 0
+        return _report(res, a, blob, where)
     if not a.meshes:
         try:  # before the checkpoint: a wrong --split should fail fast, naming the splits there are
             ds = LegauDataset(a.data, a.split)
@@ -558,6 +553,11 @@ def main(argv=None) -> int:
                                not a.no_field_metrics)  # fmt: skip
         where = f"{len(idx)} samples of {ds.root}"
     res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from}
+    return _report(res, a, blob, where)
+
+
+def _report(res: dict, a, blob: dict, where: str) -> int:
+    """Print the tables of an `eval` result and write them to --json (and .md) if asked."""
     title = f"{Path(a.checkpoint).name} (step {blob['step']}), pose from {a.pose_from}, {where}"
     print(format_tables(res, title))
     if a.json:
