@@ -31,6 +31,10 @@ Choices the paper leaves open, decided here (each is repeated where it is implem
   would need the ground-truth symmetry at test time is required.
 - One MLP per block after the three attention steps (the paper's equation has none; VGGT has one after
   each attention), to keep the step cheap on a CPU.
+- Gaussian decoder: opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
+  residuals around the observed points' mean colour (`colour_from_points`); each point's image feature is extended
+  by its pixel's colour (`point_rgb`). Without the first two, short runs faded to an empty field and every field
+  was one dark grey (README, "Loss balance").
 - Text: `text_mode="cross1"` is the paper's cross-attention to a single text token (degenerate: with one
   key the softmax is 1 and every token receives the same vector); "cross" attends to all T prompt
   embeddings; "adaln" (default) modulates every sub-layer by a scale, shift and gate computed from the
@@ -769,7 +773,8 @@ class LEGAU(nn.Module):
         field_grad_scale: the factor on the gradient that the Gaussian decoder sends back into the shared trunk
         (the refined plane tokens); the forward values are unchanged, and the decoder itself gets its full
         gradient. 1 is the plain multi-task sum, 0 a stop-gradient; training's loss balancing sets it
-        (`LossWeights.render_to_trunk`, see losses.py).
+        (`LossWeights.render_to_trunk`, see losses.py). The learnable planes enter the trunk as tokens, so their
+        share of the rendered gradient is scaled with the trunk's.
         Returns a LEGAUOutput (shapes in its definition)."""
         cfg = self.cfg
         check_batch(batch, cfg, image_features)
