@@ -134,30 +134,40 @@ def rotation_loss(pred_rot: torch.Tensor, gt_R: torch.Tensor, sym: list[str]) ->
     return torch.where(cone, y_only, full).mean()
 
 
-def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor) -> torch.Tensor:
-    """L1 on translation (B, 3), metres as the paper: mean over entries. Supervises the translation head."""
+def _per_object(x: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
+    """x (B, 3) in metres, or divided per sample by scale (B,) metres: canonical units (the object's diagonal 1)."""
+    return x if scale is None else x / scale[:, None]
+
+
+def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+    """L1 on translation (B, 3): mean over entries. Supervises the translation head.
+
+    scale: (B,) each object's bounding-box diagonal in metres, or None. With it the error is in canonical units
+    (metres / diagonal), so a centimetre weighs as much on a small mug as on a laptop: what training uses. Without
+    it, metres, as the paper writes it (a 1 cm error of a 15 cm mug would then cost 0.01).
+    """
     if pred_t.shape != gt_t.shape:
         raise ValueError(f"pred_t and gt_t shapes differ: {tuple(pred_t.shape)} vs {tuple(gt_t.shape)}")
-    return (pred_t - gt_t).abs().mean()
+    return (_per_object(pred_t, scale) - _per_object(gt_t, scale)).abs().mean()
 
 
-def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor) -> torch.Tensor:
-    """L1 on the bounding-box side lengths (B, 3), metres: mean over entries. Supervises the size head."""
+def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+    """L1 on the bounding-box side lengths (B, 3): mean over entries; scale as in `translation_loss`."""
     if pred_size.shape != gt_size.shape:
         raise ValueError(f"pred_size and gt_size shapes differ: {tuple(pred_size.shape)} vs {tuple(gt_size.shape)}")
-    return (pred_size - gt_size).abs().mean()
+    return (_per_object(pred_size, scale) - _per_object(gt_size, scale)).abs().mean()
 
 
-def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym) -> dict[str, torch.Tensor]:
+def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym, scale=None) -> dict[str, torch.Tensor]:
     """The three pose terms {"rot", "trans", "size"} (scalars); L_pose is their sum (see `total_loss`).
 
-    Translation and size are in metres, as in the paper, so a centimetre error costs 0.01: a trainer that
-    wants those terms to matter more passes them in other units (e.g. divided by the object's scale).
+    scale: (B,) object diagonals in metres for translation and size in canonical units (training passes it), or
+    None for metres.
     """
     return {
         "rot": rotation_loss(pred_rot, gt_R, sym),
-        "trans": translation_loss(pred_t, gt_t),
-        "size": size_loss(pred_size, gt_size),
+        "trans": translation_loss(pred_t, gt_t, scale),
+        "size": size_loss(pred_size, gt_size, scale),
     }
 
 
@@ -299,13 +309,13 @@ def feature_loss(
     return _masked_mean(1.0 - cos, mask[:, :, 0].bool())
 
 
-def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = False) -> tuple[torch.Tensor, ...]:
+def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = True) -> tuple[torch.Tensor, ...]:
     """The Gaussian geometry/opacity tensors to splat the *feature* channels with.
 
     Pass e.g. (means, quats, scales, opacities); returns them unchanged if grad_to_geometry, else detached.
-    The project trains with `LossWeights.feature_grad_to_geometry=True` (the shipped checkpoint too): one
-    splat of [rgb, features] serves every loss, where detaching needs a second splat of the features. The two
-    behaviours:
+    The default is what training uses (`LossWeights.feature_grad_to_geometry=True`, the shipped checkpoint too):
+    one splat of [rgb, features] serves every loss, where detaching needs a second splat of the features
+    (`train.render_gaussians` calls this function for it). The two behaviours:
     - grad_to_geometry=False: the feature loss trains only the feature channels, as in Feature 3DGS,
       whose splatting kernel the paper adapts (its backward pass drops the feature gradient to alpha). The
       target features are a low-resolution PCA of a small frozen CNN: blurry and view-inconsistent at the

@@ -60,9 +60,10 @@ from .losses import (
     LossWeights,
     depth_loss,
     feature_loss,
+    features_geometry,
     nocs_loss,
+    pose_losses,
     rgb_losses,
-    rotation_loss,
     silhouette_loss,
     term_factors,
     total_loss,
@@ -374,7 +375,7 @@ def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels:
     res = {"rgb": color[:, :, :3], "depth": img(r.depth[..., None]), "alpha": img(r.alpha[..., None])}
     if has_feat:
         if detach_feature_geometry:
-            rf = rasterize(*[g.detach() for g in geom], rep(out.features), vm, K, width, height)
+            rf = rasterize(*features_geometry(*geom, grad_to_geometry=False), rep(out.features), vm, K, width, height)
             res["feat"] = img(rf.color)
         else:
             res["feat"] = color[:, :, 3:]
@@ -391,12 +392,10 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
     t0 = time.perf_counter()
     out = model(b, image_features=feats, field_grad_scale=tc.weights.render_to_trunk)
     t1 = time.perf_counter()
-    scale = b.scale[:, None]
     terms = {
         "nocs": nocs_loss(out.nocs, b.nocs, b.sym, beta=tc.weights.nocs_beta),
-        "rot": rotation_loss(out.rot6d, b.R, b.sym),
-        "trans": (out.translation / scale - b.t / scale).abs().mean(),  # canonical units (see module docstring)
-        "size": (out.size / scale - b.size / scale).abs().mean(),
+        # translation and size in canonical units (see the module docstring): scale = each object's diagonal
+        **pose_losses(out.rot6d, out.translation, out.size, b.R, b.t, b.size, b.sym, scale=b.scale),
     }
     if stats is not None:
         stats["opaque_min"] = -1 if out.opacities is None else int((out.opacities.detach() >= 0.5).sum(1).min())
@@ -520,18 +519,20 @@ def read_log(path) -> list[dict]:
 
 
 def plot_training_curves(log: list[dict], path) -> None:
-    """Loss terms (log scale) and validation metrics against the step, written atomically to `path` (PNG)."""
-    import matplotlib
+    """Loss terms (log scale) and validation metrics against the step, written atomically to `path` (PNG).
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on a bare `matplotlib.figure.Figure`: no pyplot, no backend switch, so training inside a notebook leaves
+    the notebook's own figures alone.
+    """
+    from matplotlib.figure import Figure
 
     train = [r for r in log if r.get("kind") == "train"]
     val = [r for r in log if r.get("kind") == "val"]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig = Figure(figsize=(9, 3.2))
+    axes = fig.subplots(1, 2)
     if train:
         steps = [r["step"] for r in train]
-        for k in ["total", "nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature"]:
+        for k in ["total", "nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask"]:
             if k in train[0]:
                 axes[0].plot(steps, [r[k] for r in train], label=k, lw=1)
         axes[0].set_yscale("log")
@@ -550,7 +551,6 @@ def plot_training_curves(log: list[dict], path) -> None:
     path = Path(path)
     with atomic_write(path) as f:
         fig.savefig(f, format="png", dpi=80)
-    plt.close(fig)
 
 
 def validate(model: LEGAU, data: TrainData, n: int) -> dict:

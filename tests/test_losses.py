@@ -154,6 +154,12 @@ def test_translation_size_and_pose_losses_hand():
     assert set(terms) == {"rot", "trans", "size"} and float(terms["rot"]) == 0.0
     with pytest.raises(ValueError, match="shapes differ"):
         L.translation_loss(t_p, t_g[:, :2])
+    # canonical units: each sample's error divided by its object's diagonal (training's units)
+    scale = torch.tensor([0.5, 0.25])
+    assert float(L.translation_loss(t_p, t_g, scale[:1])) == pytest.approx((0.1 + 0.05 + 0.2) / 0.5 / 3)
+    assert float(L.size_loss(s_p, s_g, scale)) == pytest.approx((0.1 / 0.5 + 0.3 / 0.25) / 6)
+    scaled = L.pose_losses(torch.eye(3)[None], t_p, s_p[:1], torch.eye(3)[None], t_g, s_g[:1], ["none"], scale[:1])
+    assert float(scaled["trans"]) == pytest.approx(float(terms["trans"]) / 0.5)
 
 
 # --- SSIM ------------------------------------------------------------------------------------------
@@ -266,15 +272,15 @@ def test_feature_loss_hand_mask_and_finite_gradient():
     assert torch.isfinite(zero.grad).all()
 
 
-def test_features_geometry_detaches_by_default():
+def test_features_geometry_default_is_what_training_uses():
     means = torch.randn(4, 3, requires_grad=True)
     opac = torch.rand(4, requires_grad=True)
-    m2, o2 = L.features_geometry(means, opac)
+    m2, o2 = L.features_geometry(means, opac, grad_to_geometry=False)
     assert not m2.requires_grad and not o2.requires_grad
-    m3, o3 = L.features_geometry(means, opac, grad_to_geometry=True)
+    m3, o3 = L.features_geometry(means, opac)  # the default: the feature loss reaches geometry and opacity
     (m3.sum() + o3.sum()).backward()
     assert means.grad is not None and opac.grad is not None
-    assert L.LossWeights().feature_grad_to_geometry is True  # what training uses: one splat for all channels
+    assert L.LossWeights().feature_grad_to_geometry is True  # the same default: one splat for all channels
 
 
 # --- the total -------------------------------------------------------------------------------------

@@ -127,11 +127,17 @@ def test_loss_terms_all_present_finite_and_reach_the_field(tmp_path, enc, data):
     (terms["rgb_l1"] + terms["depth"]).backward()
     assert model.gaussians.out.weight.grad.abs().sum() > 0
     assert model.nocs_head.mlp[0].weight.grad is None or model.nocs_head.mlp[0].weight.grad.abs().sum() == 0
-    # the translation term is in canonical units: |t_pred - t| / scale, checked by hand
+    # the pose terms, by hand: L1 on the 6D, translation and size in canonical units (|error| / diagonal), the
+    # formulas loss_terms wrote inline before it called losses.pose_losses (the same values to 1e-6)
     with torch.no_grad():
         out = model(b, image_features=feats)
-        hand = ((out.translation - b.t).abs() / b.scale[:, None]).mean()
-    assert float(terms["trans"].detach()) == pytest.approx(float(hand), rel=1e-5)
+        hand_t = ((out.translation - b.t).abs() / b.scale[:, None]).mean()
+        hand_s = ((out.size - b.size).abs() / b.scale[:, None]).mean()
+        err6 = (out.rot6d - torch.cat([b.R[:, :, 0], b.R[:, :, 1]], -1)).abs()
+        cone = torch.tensor([s == "y-cone" for s in b.sym])
+        hand_r = torch.where(cone, err6[:, 3:].mean(-1), err6.mean(-1)).mean()
+    for name, hand in (("trans", hand_t), ("size", hand_s), ("rot", hand_r)):
+        assert float(terms[name].detach()) == pytest.approx(float(hand), rel=1e-6, abs=1e-7), name
 
 
 def test_resume_is_exact_and_ctrl_c_saves(tmp_path, enc, data):
@@ -309,3 +315,17 @@ def test_field_never_collapses_in_a_short_tiny_run(tmp_path, data):
     with torch.no_grad():
         opaque = (r["model"].eval()(b, image_features=feats).opacities >= 0.5).sum(1)
     assert int(opaque.min()) > 0, opaque.tolist()
+
+
+def test_curves_leave_the_pyplot_backend_alone(tmp_path, data):
+    """A notebook's backend (here svg, standing in for inline) survives train(): the curves need no pyplot."""
+    import matplotlib
+
+    before = matplotlib.get_backend()
+    matplotlib.use("svg", force=True)
+    try:
+        train(tiny_tc(tmp_path, steps=2), data=data, log=lambda *_: None)
+        assert matplotlib.get_backend() == "svg"
+    finally:
+        matplotlib.use(before, force=True)
+    assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
