@@ -9,19 +9,11 @@ import pytest
 import torch
 
 from legau_min.data import DEPTH_UNIT, SAMPLES_DIR, LegauDataset
-from legau_min.encoder import load_image_encoder
 from legau_min.geometry import project
-from legau_min.model import LEGAU, Config
 from legau_min.predict import MIN_POINTS, predict, prediction_figure, sample_points
 from legau_min.train import save_checkpoint
 
 torch.set_num_threads(1)
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()).eval()
 
 
 @pytest.fixture(scope="module")

@@ -14,10 +14,8 @@ import torch
 from skimage.io import imsave
 
 from legau_min.__main__ import main
-from legau_min.encoder import load_image_encoder
 from legau_min.errors import BadInput
 from legau_min.geometry import intrinsics, rot_x, rot_y
-from legau_min.model import LEGAU, Config
 from legau_min.predict import CROP_CONTEXT, crop_box, crop_frame, predict, predict_frame
 from legau_min.render import render_mesh
 from legau_min.shapes import make_object
@@ -25,12 +23,6 @@ from legau_min.train import save_checkpoint
 
 torch.set_num_threads(1)
 K_CV = intrinsics(577.5, 577.5, 319.5, 239.5)  # NOCS CAMERA, OpenCV convention (pixel centres at integers)
-
-
-@pytest.fixture(scope="module")
-def model():
-    torch.manual_seed(0)
-    return LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()).eval()
 
 
 @pytest.fixture(scope="module")
