@@ -25,6 +25,7 @@ COMMANDS = {
     "bench-shapes": ("legau_min.shapes", "bench_main", "make_object time and face counts per category"),
     "train": ("legau_min.train", "main", "train LEGAU (AdamW, cosine, checkpoints, validation, --resume)"),
     "bench-train": ("legau_min.train", "bench_main", "time a whole training step and its phases"),
+    "ablate": ("legau_min.ablate", "main", "the ablation study: arms x seeds, trained, scored on test, bootstrapped"),
     "eval": ("legau_min.evaluate", "main", "pose and shape metrics of a checkpoint on held-out data"),
     "export-nocs": (
         "legau_min.nocs_format",

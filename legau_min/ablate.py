@@ -1,0 +1,636 @@
+"""The ablation study: `python -m legau_min ablate`. What does each part of LEGAU add?
+
+Every arm trains the same network recipe (`train.TrainConfig`'s defaults, the shipped recipe) with one thing
+changed, for the same number of steps, batch size, schedule and seeds, on the same data, and is scored on the
+same held-out `test` split (shapes nobody tuned on). A seed sets the model's initialisation and the batch
+order (every random choice of step s comes from [seed, s]); the data stay fixed.
+
+Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no training cost):
+
+    full          the shipped recipe
+    no_field      use_field=False: no triplane tokens, no Gaussians, no rendered losses
+    no_semantic   semantic_features=False: Gaussians without feature channels (no feature loss)
+    no_text       use_text=False: no text embedding; the category enters only via its mean size
+    text_cross1   the paper's text conditioning: cross-attention to the one prompt token
+    no_render     the field's tokens kept, no rendered losses (render_objects=0): the decoder never trains
+    nocs_pose     `full`'s checkpoints, pose by NOCS + RANSAC Umeyama instead of the pose head
+    <arm>_refineN `<arm>`'s checkpoints, head pose refined for N steps through the field (refine.py)
+
+Layout: the run folders are RUNS/<arm>/seed<k>/ (a `train` run folder: last.pt, log.jsonl, train.out, plus
+job.json, the job's settings, result.json, its scores, and samples.npz, its per-sample errors). The summary
+goes to OUT/ablation.json, OUT/ablation.md and OUT/ablation.png. `--resume` skips finished runs (result.json
+present), continues half-finished ones from last.pt (exact: train's resume) and refuses a run folder whose
+job.json names other settings (a stale run).
+
+Statistics (`paired_bootstrap`): for each arm against `full`, the difference (arm minus full) of 10deg5cm and
+5deg2cm as fractions, with a 95 % paired bootstrap interval. The unit of resampling is the test instance (the
+samples of one instance are correlated); each arm's seeds are pooled (an instance's value is its success rate
+over all samples of all seeds of that arm), so an interval covers shape sampling, and seed noise through the
+pooled rates. Instances are resampled within their category, so each resample keeps the benchmark's mean over
+categories. 10,000 resamples with a fixed seed; `mid` is the observed difference.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import shutil
+import sys
+import time
+from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+from dataclasses import asdict, dataclass, field
+from multiprocessing import get_context
+from pathlib import Path
+
+import numpy as np
+
+from .categories import CATEGORY_NAMES
+from .errors import ArgumentParser, BadInput, MissingFile, check_int
+from .files import atomic_write
+
+# --------------------------------------------------------------------------------------------------
+# 1. Arms
+# --------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Arm:
+    doc: str  # one line for the tables
+    model: dict = field(default_factory=dict)  # Config overrides of the `small` preset
+    train: dict = field(default_factory=dict)  # TrainConfig overrides
+
+
+ARMS = {
+    "full": Arm("the shipped recipe"),
+    "no_field": Arm("no triplane tokens, Gaussians or rendered losses", model={"use_field": False}),
+    "no_semantic": Arm("Gaussians without feature channels", model={"semantic_features": False}),
+    "no_text": Arm("no text embedding (mean size only)", model={"use_text": False}),
+    "text_cross1": Arm("the paper's cross-attention to one text token", model={"text_mode": "cross1"}),
+    "no_render": Arm("field tokens kept, no rendered losses", train={"render_objects": 0}),
+}
+DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN
+MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 3 seeds for these
+FRONTS = ("camera", "laptop", "mug (handle visible)")  # categories (and the mug group) whose front matters
+METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm")  # the pose metrics of the tables, eval's keys
+FIELD_METRICS = ("silhouette_iou", "psnr_masked", "psnr_flat_oracle", "chamfer_l1", "chamfer_l1_medoid")
+DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0)}  # metric: (degrees, centimetres)
+RESAMPLES = 10_000
+BOOTSTRAP_SEED = 0
+
+# The paper's Table 2 (LEGAU), 10deg5cm in points: (dataset, full, without). Its printed percentages are relative.
+PAPER_TABLE2 = {
+    "no_field": ("HouseCat6D", 57.4, 52.0),
+    "no_semantic": ("HouseCat6D", 57.4, 55.1),
+    "no_text": ("SOPE", 44.2, 40.7),
+}
+
+
+def arm_spec(name: str) -> dict:
+    """{"kind": "train" | "derived", ...} for an arm name; an unknown name is a BadInput listing the known ones."""
+    if name in ARMS:
+        return {"kind": "train", "arm": name, **asdict(ARMS[name])}
+    m = re.fullmatch(r"(\w+?)_refine(\d+)", name)
+    if name in DERIVED or (m and m.group(1) in ARMS):
+        base, pose_from, refine = DERIVED[name] if name in DERIVED else (m.group(1), "head", int(m.group(2)))
+        if refine and ARMS[base].model.get("use_field") is False:
+            raise BadInput(f"arm {name}: refinement needs a field, and {base} has none")
+        return {"kind": "derived", "arm": name, "base": base, "pose_from": pose_from, "refine": refine}
+    known = ", ".join(list(ARMS) + list(DERIVED) + ["<arm>_refineN"])
+    raise BadInput(f"unknown arm {name!r}; known arms: {known}")
+
+
+# --------------------------------------------------------------------------------------------------
+# 2. One job: train one (arm, seed), then score it on the test split
+# --------------------------------------------------------------------------------------------------
+
+
+def job_settings(spec: dict, seed: int, study: dict) -> dict:
+    """What a run folder's job.json records: everything that must match for --resume to reuse the run."""
+    keys = ("config", "data", "steps", "batch_size", "val_samples") if spec["kind"] == "train" else ()
+    return {**spec, "seed": seed, "test_data": study["test_data"], **{k: study[k] for k in keys}}
+
+
+def _tee(path: Path):
+    """A log function that appends lines to `path` (one job's train.out)."""
+
+    def log(msg: str) -> None:
+        with open(path, "a") as f:
+            f.write(str(msg) + "\n")
+
+    return log
+
+
+def score_checkpoint(ckpt, test_data, pose_from: str = "head", refine: int = 0, batch_size: int = 32) -> dict:
+    """eval's tables of checkpoint `ckpt` on the whole `test` split of `test_data`, with per-sample errors.
+
+    Returns {"overall", "per_category", "samples": {"instance", "category", "rot_deg", "trans_cm", "iou",
+    "handle_visible"} (numpy arrays, one entry per sample), "eval_s", "refine_s_per_crop" (with refine)}.
+    """
+    import torch
+
+    from .data import LegauDataset
+    from .evaluate import canonical_medoid_surfaces, evaluate_indices
+    from .train import load_checkpoint
+
+    torch.set_num_threads(1)
+    model, _ = load_checkpoint(ckpt)
+    ds = LegauDataset(test_data, "test")
+    t0 = time.perf_counter()
+    kw = {"refine": refine} if refine else {}
+    res = evaluate_indices(model, ds, np.arange(len(ds)), pose_from, None, batch_size, canonical_medoid_surfaces(),
+                           0, model.cfg.use_field, **kw)  # fmt: skip
+    per = res["per_sample"]
+    out = {"overall": res["overall"], "per_category": res["per_category"], "eval_s": time.perf_counter() - t0,
+           "samples": {"instance": np.asarray(ds.arrays["instance"])[per["index"]], "category": per["category"],
+                       "rot_deg": per["rot_deg"], "trans_cm": per["trans_cm"], "iou": per["iou"],
+                       "handle_visible": per["handle_visible"]}}  # fmt: skip
+    if "refine_s" in res:
+        out["refine_s_per_crop"] = res["refine_s"] / len(ds)
+    return out
+
+
+def _write_result(folder: Path, r: dict, extra: dict) -> None:
+    with atomic_write(folder / "samples.npz") as f:
+        np.savez(f, **{k: np.asarray(v) for k, v in r.pop("samples").items()})
+    with atomic_write(folder / "result.json", "w") as f:
+        json.dump({**r, **extra}, f, indent=1)
+
+
+def run_job(job: dict) -> dict:
+    """Train and score one job (in a worker process). Returns {"name", "status": done | unfinished}.
+
+    A train job resumes its run folder's last.pt when there is one; a run stopped by its time budget
+    (`budget_min`) returns "unfinished" and is continued by the next `ablate --resume`.
+    """
+    import torch
+
+    from .train import TrainConfig, read_checkpoint, train
+
+    torch.set_num_threads(1)
+    folder, s = Path(job["folder"]), job["settings"]
+    folder.mkdir(parents=True, exist_ok=True)
+    log = _tee(folder / "train.out")
+    t0 = time.perf_counter()
+    if s["kind"] == "derived":
+        r = score_checkpoint(job["checkpoint"], s["test_data"], s["pose_from"], s["refine"])
+        _write_result(folder, r, {"wall_s": time.perf_counter() - t0, "checkpoint": job["checkpoint"]})
+        return {"name": job["name"], "status": "done"}
+    last = folder / "last.pt"
+    step = read_checkpoint(last)["step"] if last.exists() else 0
+    wall = job.get("wall_s_before", 0.0)
+    if step < s["steps"]:
+        tc = TrainConfig(config=s["config"], data=s["data"], out=str(folder), steps=s["steps"],
+                         batch_size=s["batch_size"], seed=s["seed"], threads=1, val_every=0,
+                         val_samples=s["val_samples"], progress=False, max_minutes=job.get("budget_min", 0.0),
+                         model=dict(s["model"]), **s["train"])  # fmt: skip
+        res = train(tc, resume=last.exists(), log=log, overwrite=not last.exists())  # no last.pt: start afresh
+        wall += time.perf_counter() - t0
+        (folder / "wall_s.json").write_text(json.dumps({"wall_s": wall}))  # a resumed run adds to it
+        if res["budget_stop"] or res["interrupted"]:
+            return {"name": job["name"], "status": "unfinished"}
+        val = res["val"]
+    else:
+        val = json.loads((folder / "val.json").read_text()) if (folder / "val.json").exists() else None
+    (folder / "val.json").write_text(json.dumps(val))
+    blob = read_checkpoint(last)
+    t1 = time.perf_counter()
+    r = score_checkpoint(last, s["test_data"])
+    wall += time.perf_counter() - t1
+    step_s = blob.get("elapsed_s", float("nan")) / max(1, blob["step"])
+    _write_result(folder, r, {"wall_s": wall, "step_s": step_s, "train_s": blob.get("elapsed_s"), "val": val,
+                              "step": blob["step"]})  # fmt: skip
+    return {"name": job["name"], "status": "done"}
+
+
+# --------------------------------------------------------------------------------------------------
+# 3. Statistics
+# --------------------------------------------------------------------------------------------------
+
+
+def instance_rates(samples: list[dict], metric: str, group: str | None = None) -> dict[int, tuple[str, float]]:
+    """{instance: (category, success rate of `metric` over all samples of all the given seeds)}.
+
+    samples: one per seed, the arrays of samples.npz. group: only that category ("camera") or the mug group
+    "mug (handle visible)". Success is eval's: rotation < a degrees and translation < b cm (strict).
+    """
+    deg, cm = DELTA_METRICS[metric]
+    hits, counts, cats = {}, {}, {}
+    for s in samples:
+        ok = (np.asarray(s["rot_deg"]) < deg) & (np.asarray(s["trans_cm"]) < cm)
+        sel = np.ones(len(ok), bool)
+        if group is not None:
+            cat = "mug" if group.startswith("mug") else group
+            sel = np.asarray(s["category"]) == cat
+            if group == "mug (handle visible)":
+                sel &= np.asarray(s["handle_visible"]).astype(bool)
+        for i, c, k in zip(np.asarray(s["instance"])[sel], np.asarray(s["category"])[sel], ok[sel], strict=True):
+            hits[int(i)] = hits.get(int(i), 0) + int(k)
+            counts[int(i)] = counts.get(int(i), 0) + 1
+            cats[int(i)] = str(c)
+    return {i: (cats[i], hits[i] / counts[i]) for i in hits}
+
+
+def paired_bootstrap(arm: dict, base: dict, resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED) -> list[float]:
+    """[lo, mid, hi]: the 95 % paired bootstrap interval of (arm - base), each {instance: (category, rate)}.
+
+    Only instances both have are paired. A resample draws, within each category, as many instances as it has,
+    with replacement, and averages the per-instance differences per category, then over categories (eval's
+    mean over categories). mid is the difference on the data themselves, not a resample's.
+    """
+    common = sorted(set(arm) & set(base))
+    if not common:
+        return [float("nan")] * 3
+    cats = sorted({base[i][0] for i in common})
+    rng = np.random.default_rng(seed)
+    mid, boot = 0.0, np.zeros(resamples)
+    for c in cats:
+        d = np.array([arm[i][1] - base[i][1] for i in common if base[i][0] == c])
+        mid += d.mean() / len(cats)
+        boot += d[rng.integers(0, len(d), (resamples, len(d)))].mean(axis=1) / len(cats)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return [float(lo), float(mid), float(hi)]
+
+
+def _mean_std(values: list[float]) -> tuple[float, float]:
+    v = np.asarray([x for x in values if x is not None and not math.isnan(x)], np.float64)
+    if not len(v):
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1)) if len(v) > 1 else float("nan")
+
+
+# --------------------------------------------------------------------------------------------------
+# 4. The summary: ablation.json, ablation.md, ablation.png
+# --------------------------------------------------------------------------------------------------
+
+
+def summarise(study: dict, runs: Path) -> dict:
+    """Collect every finished run of the study into the ablation.json layout (see the issue)."""
+    arms, samples = {}, {}
+    for name, seeds in study["seeds"].items():
+        per_seed, samples[name] = {}, []
+        for k in seeds:
+            f = runs / name / f"seed{k}"
+            if not (f / "result.json").exists():
+                continue
+            r = json.loads((f / "result.json").read_text())
+            cats = {c: r["per_category"][c] for c in list(CATEGORY_NAMES) + list(FRONTS) if c in r["per_category"]}
+            per_seed[str(k)] = {"overall": r["overall"], "per_category": cats, "wall_s": r.get("wall_s"),
+                                "step_s": r.get("step_s"), "val": r.get("val"),
+                                "refine_s_per_crop": r.get("refine_s_per_crop")}  # fmt: skip
+            with np.load(f / "samples.npz") as z:
+                samples[name].append({key: z[key] for key in z.files})
+        if not per_seed:
+            continue
+        runs_ = list(per_seed.values())
+        keys = [k for k in runs_[0]["overall"] if isinstance(runs_[0]["overall"][k], (int, float))]
+        mean, std = {}, {}
+        for k in keys:
+            mean[k], std[k] = _mean_std([r["overall"].get(k) for r in runs_])
+        for k in ("wall_s", "step_s", "refine_s_per_crop"):
+            if runs_[0].get(k) is not None:
+                mean[k], std[k] = _mean_std([r[k] for r in runs_])
+        cat_mean, cat_std = {}, {}
+        for c in runs_[0]["per_category"]:
+            cat_mean[c], cat_std[c] = {}, {}
+            for k in METRICS:
+                cat_mean[c][k], cat_std[c][k] = _mean_std([r["per_category"][c][k] for r in runs_])
+        arms[name] = {"doc": _doc(name), "seeds": per_seed, "mean": mean, "std": std,
+                      "per_category_mean": cat_mean, "per_category_std": cat_std}  # fmt: skip
+    deltas = {}
+    if samples.get("full"):
+        for name in arms:
+            if name == "full" or not samples[name]:
+                continue
+            d = {m: paired_bootstrap(instance_rates(samples[name], m), instance_rates(samples["full"], m))
+                 for m in DELTA_METRICS}  # fmt: skip
+            d["fronts"] = {g: {m: paired_bootstrap(instance_rates(samples[name], m, g),
+                                                   instance_rates(samples["full"], m, g)) for m in DELTA_METRICS}
+                           for g in FRONTS}  # fmt: skip
+            deltas[name] = d
+    return {"config": study, "arms": arms, "deltas": deltas}
+
+
+def _doc(name: str) -> str:
+    spec = arm_spec(name)
+    if spec["kind"] == "train":
+        return ARMS[name].doc
+    if spec["refine"]:
+        return f"{spec['base']}'s checkpoints, head pose refined {spec['refine']} steps through the field"
+    return f"{spec['base']}'s checkpoints, pose by NOCS + RANSAC Umeyama"
+
+
+def _pct(x: float) -> str:
+    return "" if x is None or math.isnan(x) else f"{100 * x:.1f}"
+
+
+def _pm(mean: dict, std: dict, k: str) -> str:
+    if k not in mean or math.isnan(mean[k]):
+        return ""
+    s = std.get(k, float("nan"))
+    return f"{100 * mean[k]:.1f}" + ("" if math.isnan(s) else f" ± {100 * s:.1f}")
+
+
+def format_markdown(summary: dict) -> str:
+    """The tables of ablation.md: per arm mean ± std over seeds (percent), then the deltas against full."""
+    c, arms = summary["config"], summary["arms"]
+    lines = [f"# Ablation: {c['steps']} steps, batch {c['batch_size']}, trained on {c['data']}, scored on the "
+             f"{c['n_test']} test samples of {c['test_data']}", "",
+             "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; step_s and wall are per run.",
+             "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | camera | laptop | mug (handle visible) "
+             "| silhouette IoU | PSNR (dB) | s/step | wall (min) |", "|" + "---|" * 13]  # fmt: skip
+    for name, a in arms.items():
+        m, s, cm, cs = a["mean"], a["std"], a["per_category_mean"], a["per_category_std"]
+        fronts = [_pm(cm[g], cs[g], "10deg5cm") if g in cm else "" for g in FRONTS]
+        sil = _pm(m, s, "silhouette_iou")
+        psnr = "" if math.isnan(m.get("psnr_masked", float("nan"))) else f"{m['psnr_masked']:.2f}"
+        step = f"{m['step_s']:.2f}" if "step_s" in m else ""
+        wall = f"{m['wall_s'] / 60:.1f}" if "wall_s" in m else ""
+        lines.append(f"| {name} | {len(a['seeds'])} | {_pm(m, s, '10deg5cm')} | {_pm(m, s, '5deg2cm')} | "
+                     f"{_pm(m, s, 'IoU75')} | {_pm(m, s, 'VUS@10deg5cm')} | {' | '.join(fronts)} | {sil} | {psnr} | "
+                     f"{step} | {wall} |")  # fmt: skip
+    lines += ["", "Arm minus full, points (fraction x 100), with the 95 % paired bootstrap interval over test "
+              f"instances ({c['resamples']:,} resamples, seed {c['bootstrap_seed']}, seeds pooled); **real** = the "
+              "interval excludes 0.", "", "| arm | what it changes | 10deg5cm | 5deg2cm | camera 5deg2cm | "
+              "laptop 5deg2cm | mug (handle visible) 5deg2cm |", "|" + "---|" * 7]  # fmt: skip
+    for name, d in summary["deltas"].items():
+        cells = [_delta(d[m]) for m in DELTA_METRICS] + [_delta(d["fronts"][g]["5deg2cm"]) for g in FRONTS]
+        lines.append(f"| {name} | {arms[name]['doc']} | " + " | ".join(cells) + " |")
+    if any(k in summary["deltas"] for k in PAPER_TABLE2):
+        lines += ["", "Beside the paper's Table 2 (10deg5cm, points; the paper's datasets and scale, ours in miniature):",
+                  "", "| ablation | paper: dataset, full -> without | paper: difference | here: difference [95 % interval] |",
+                  "|---|---|---|---|"]  # fmt: skip
+        for name, (ds, full, without) in PAPER_TABLE2.items():
+            if name in summary["deltas"]:
+                lines.append(f"| {name} | {ds}: {full} -> {without} | {without - full:+.1f} | "
+                             f"{_delta(summary['deltas'][name]['10deg5cm'])} |")  # fmt: skip
+    return "\n".join(lines) + "\n"
+
+
+def _delta(iv: list[float]) -> str:
+    lo, mid, hi = iv
+    if math.isnan(mid):
+        return ""
+    real = " **real**" if lo > 0 or hi < 0 else ""
+    return f"{100 * mid:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]{real}"
+
+
+def plot_summary(summary: dict, path) -> None:
+    """ablation.png: one panel per metric (arms on x, a dot per seed, the mean as a bar), and the deltas
+    against full with their intervals. Drawn on a bare Figure (no pyplot, no backend switch)."""
+    from matplotlib.figure import Figure
+
+    arms = list(summary["arms"])
+    panels = [("overall", k) for k in METRICS] + [(g, "10deg5cm") for g in FRONTS]
+    fig = Figure(figsize=(16, 8.5), dpi=80, layout="constrained")
+    axes = fig.subplots(3, 3).ravel()
+    x = np.arange(len(arms))
+    for ax, (where, k) in zip(axes, panels, strict=False):
+        for j, name in enumerate(arms):
+            a = summary["arms"][name]
+            vals = [r["overall"][k] if where == "overall" else r["per_category"].get(where, {}).get(k, np.nan)
+                    for r in a["seeds"].values()]  # fmt: skip
+            vals = 100 * np.asarray(vals, np.float64)
+            if not np.isfinite(vals).any():
+                continue  # this category is not in the test split
+            ax.bar(j, np.nanmean(vals), color="C0" if name == "full" else "C7", alpha=0.6)
+            ax.plot(np.full(len(vals), j) + np.linspace(-0.15, 0.15, len(vals)), vals, "ko", ms=4)
+        ax.set_title(f"{k} ({'mean over classes' if where == 'overall' else where})")
+        ax.set_ylabel("percent")
+        ax.set_xticks(x, arms, rotation=30, ha="right", fontsize=8)
+        lo = min(100 * np.nanmin([r["overall"][k] for a in summary["arms"].values() for r in a["seeds"].values()])
+                 if where == "overall" else 0, 100)  # fmt: skip
+        ax.set_ylim(max(0, lo - 10) if where == "overall" else 0, 100)
+    for ax, m in zip(axes[len(panels) :], DELTA_METRICS, strict=False):
+        names = [n for n in arms if n in summary["deltas"]]
+        iv = 100 * np.asarray([summary["deltas"][n][m] for n in names], np.float64).reshape(-1, 3)
+        if len(names):
+            ax.errorbar(np.arange(len(names)), iv[:, 1], yerr=[iv[:, 1] - iv[:, 0], iv[:, 2] - iv[:, 1]], fmt="o",
+                        color="C3", capsize=4, label="arm - full, 95 % paired bootstrap interval")  # fmt: skip
+            ax.set_xticks(np.arange(len(names)), names, rotation=30, ha="right", fontsize=8)
+        ax.axhline(0, color="k", lw=0.8)
+        ax.set_title(f"{m}: arm minus full")
+        ax.set_ylabel("points")
+        ax.legend(fontsize=7, loc="lower left")
+    c = summary["config"]
+    fig.suptitle(f"Ablation: {c['steps']} steps, batch {c['batch_size']}, test split of {c['test_data']} "
+                 "(dots: seeds; bars: their mean)")  # fmt: skip
+    with atomic_write(Path(path)) as f:
+        fig.savefig(f, format="png")
+
+
+def write_outputs(study: dict, runs: Path, out: Path) -> dict:
+    summary = summarise(study, runs)
+    out.mkdir(parents=True, exist_ok=True)
+    with atomic_write(out / "ablation.json", "w") as f:
+        json.dump(summary, f, indent=1)
+    with atomic_write(out / "ablation.md", "w") as f:
+        f.write(format_markdown(summary))
+    if summary["arms"]:
+        plot_summary(summary, out / "ablation.png")
+    return summary
+
+
+# --------------------------------------------------------------------------------------------------
+# 5. The command
+# --------------------------------------------------------------------------------------------------
+
+
+def _ints(text: str, flag: str) -> list[int]:
+    try:
+        v = [int(x) for x in text.split(",") if x.strip()]
+    except ValueError:
+        raise BadInput(f"{flag} takes comma-separated integers, e.g. 0,1,2; got {text!r}") from None
+    if not v or len(set(v)) != len(v) or min(v) < 0:
+        raise BadInput(f"{flag} needs distinct integers >= 0, got {text!r}")
+    return v
+
+
+def plan(study: dict, runs: Path) -> list[dict]:
+    """The jobs in the order they should run: seed by seed (so a stopped study has whole seeds), the slow
+    field arms first within a seed; a derived job after the base run it scores."""
+    jobs = []
+    slow_first = sorted(study["arms"], key=lambda n: ARMS[n].model.get("use_field") is False if n in ARMS else False)
+    for k in sorted({s for seeds in study["seeds"].values() for s in seeds}):
+        for name in slow_first:
+            if k not in study["seeds"][name]:
+                continue
+            spec = arm_spec(name)
+            job = {"name": f"{name}/seed{k}", "folder": str(runs / name / f"seed{k}"),
+                   "settings": job_settings(spec, k, study), "after": None}  # fmt: skip
+            if spec["kind"] == "derived":
+                job["after"] = f"{spec['base']}/seed{k}"
+                job["checkpoint"] = str(runs / spec["base"] / f"seed{k}" / "last.pt")
+            jobs.append(job)
+    return jobs
+
+
+def _check_folders(jobs: list[dict], resume: bool, overwrite: bool) -> list[dict]:
+    """Refuse stale or unexpected run folders; returns the jobs still to run."""
+    todo = []
+    for j in jobs:
+        f = Path(j["folder"])
+        if overwrite and f.exists():
+            shutil.rmtree(f)
+        settings = f / "job.json"
+        if settings.exists():
+            if not resume:
+                raise BadInput(f"{f} already holds a run of a study; --resume continues the study, --overwrite "
+                               "starts these runs again")  # fmt: skip
+            old = json.loads(settings.read_text())
+            if old != json.loads(json.dumps(j["settings"])):
+                diff = ", ".join(f"{k}: {old.get(k)!r} vs {v!r}" for k, v in j["settings"].items() if old.get(k) != v)
+                raise BadInput(f"{f} is a stale run of other settings ({diff}); use another --runs or --overwrite")
+        elif f.exists() and any(f.iterdir()):
+            raise BadInput(f"{f} is not empty but holds no job.json; move it away or use --overwrite")
+        if (f / "result.json").exists():
+            continue  # finished: --resume skips it
+        todo.append(j)
+    return todo
+
+
+def run_study(study: dict, runs: Path, out: Path, parallel: int, resume: bool, overwrite: bool,
+              max_minutes: float = 0.0, log=print) -> dict:  # fmt: skip
+    """Run every unfinished job of the study, `parallel` at a time, then write the summary. Returns it."""
+    jobs = plan(study, runs)
+    todo = _check_folders(jobs, resume, overwrite)
+    done = {j["name"] for j in jobs} - {j["name"] for j in todo}
+    if done:
+        log(f"--resume: {len(done)} finished run(s) skipped: {', '.join(sorted(done))}")
+    for j in todo:
+        Path(j["folder"]).mkdir(parents=True, exist_ok=True)
+        with atomic_write(Path(j["folder"]) / "job.json", "w") as f:
+            json.dump(j["settings"], f, indent=1)
+        wall = Path(j["folder"]) / "wall_s.json"
+        j["wall_s_before"] = json.loads(wall.read_text())["wall_s"] if wall.exists() else 0.0
+    t0, unfinished, running = time.perf_counter(), [], {}
+    pending = list(todo)
+    ctx = get_context("spawn")  # fresh interpreters: no torch thread pools or locks inherited
+    with ProcessPoolExecutor(max_workers=parallel, mp_context=ctx) as pool:
+        try:
+            while pending or running:
+                left = max_minutes - (time.perf_counter() - t0) / 60 if max_minutes else 0.0
+                out_of_time = bool(max_minutes) and left <= 0
+                started = {r["name"] for r in running.values()}
+                for j in list(pending):
+                    if len(running) >= parallel or out_of_time:
+                        break
+                    if j["after"] is not None and (j["after"] in started or j["after"] in {p["name"] for p in pending}):
+                        continue  # its base run is not finished yet
+                    if j["after"] is not None and not Path(j["checkpoint"]).exists():
+                        unfinished.append(j["name"])
+                        pending.remove(j)
+                        continue
+                    j["budget_min"] = max(left, 1e-3) if max_minutes else 0.0
+                    log(f"[{time.perf_counter() - t0:7.0f} s] start {j['name']} -> {j['folder']}/train.out")
+                    running[pool.submit(run_job, j)] = j
+                    pending.remove(j)
+                if out_of_time and not running:
+                    unfinished += [j["name"] for j in pending]
+                    break
+                if not running:
+                    break
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for fut in finished:
+                    j = running.pop(fut)
+                    r = fut.result()
+                    log(f"[{time.perf_counter() - t0:7.0f} s] {r['status']} {j['name']}")
+                    if r["status"] != "done":
+                        unfinished.append(j["name"])
+        except KeyboardInterrupt:
+            log("interrupted: the runs save their last.pt; `ablate --resume` continues")
+            pool.shutdown(wait=True, cancel_futures=True)
+            write_outputs(study, runs, out)
+            raise
+    summary = write_outputs(study, runs, out)
+    if unfinished:
+        log(f"unfinished (time budget): {', '.join(unfinished)}; `ablate --resume` with the same options continues")
+    log(f"wrote {out / 'ablation.json'}, {out / 'ablation.md'}, {out / 'ablation.png'}")
+    summary["unfinished"] = unfinished
+    return summary
+
+
+def main(argv=None) -> int:
+    ap = ArgumentParser(prog="python -m legau_min ablate", description=__doc__.split("\n\n")[0])
+    ap.add_argument(
+        "--data", default="data/legau_small", help="training data with train/ and val/ (default %(default)s)"
+    )
+    ap.add_argument("--test-data", default=None,
+                    help="dataset holding the test/ split to score on (default: --data)")  # fmt: skip
+    ap.add_argument("--out", default="runs/ablation", help="where ablation.json/.md/.png go (default %(default)s)")
+    ap.add_argument("--runs", default=None, help="where the run folders go (default: OUT/runs)")
+    ap.add_argument("--arms", default="full,no_field,no_semantic,no_text,text_cross1,no_render,nocs_pose",
+                    help="comma-separated arms (default %(default)s); see the module docstring")  # fmt: skip
+    ap.add_argument("--seeds", default="0,1,2", help="training seeds of every arm (default %(default)s)")
+    ap.add_argument("--seeds-per-arm", default="",
+                    help="fewer seeds for some arms, e.g. text_cross1=2,no_render=2: the first K of --seeds")  # fmt: skip
+    ap.add_argument(
+        "--config", default="small", help="model preset of every arm (default %(default)s; tiny for a smoke test)"
+    )
+    ap.add_argument("--steps", type=int, default=1200, help="training steps of every arm (default %(default)s)")
+    ap.add_argument("--batch-size", type=int, default=16, help="samples per step (default %(default)s)")
+    ap.add_argument("--val-samples", type=int, default=240,
+                    help="held-out val samples scored once at the end of each run (default %(default)s)")  # fmt: skip
+    ap.add_argument("--parallel", type=int, default=2, help="runs side by side, one thread each (default %(default)s)")
+    ap.add_argument(
+        "--max-minutes",
+        type=float,
+        default=0.0,
+        help="wall-time budget of this invocation; unfinished runs continue with --resume (0 = none)",
+    )
+    ap.add_argument("--resume", action="store_true", help="skip finished runs, continue half-finished ones")
+    ap.add_argument("--overwrite", action="store_true", help="delete this study's run folders and start again")
+    a = ap.parse_args(argv)
+    check_int(a.steps, "--steps", 1)
+    check_int(a.batch_size, "--batch-size", 1)
+    check_int(a.parallel, "--parallel", 1)
+    check_int(a.val_samples, "--val-samples", 0)
+    if a.max_minutes < 0 or (a.max_minutes and a.max_minutes * 60 < 5):
+        raise BadInput(f"--max-minutes {a.max_minutes} is too small for one training step and its scoring "
+                       "(give at least 0.1, or 0 for no budget)")  # fmt: skip
+    if a.resume and a.overwrite:
+        raise BadInput("--resume and --overwrite contradict each other: choose one")
+    arms = [x.strip() for x in a.arms.split(",") if x.strip()]
+    for name in arms:
+        arm_spec(name)
+    for name in arms:
+        spec = arm_spec(name)
+        if spec["kind"] == "derived" and spec["base"] not in arms:
+            raise BadInput(f"arm {name} scores {spec['base']}'s checkpoints: add {spec['base']} to --arms")
+    seeds = _ints(a.seeds, "--seeds")
+    per_arm = {name: list(seeds) for name in arms}
+    for item in filter(None, (x.strip() for x in a.seeds_per_arm.split(","))):
+        name, _, k = item.partition("=")
+        if name not in per_arm or not k.isdigit() or not 1 <= int(k) <= len(seeds):
+            raise BadInput(f"--seeds-per-arm {item!r}: give ARM=K with ARM in --arms and 1 <= K <= {len(seeds)}")
+        per_arm[name] = seeds[: int(k)]
+    for name in arms:  # a derived arm has the seeds of its base
+        spec = arm_spec(name)
+        if spec["kind"] == "derived":
+            per_arm[name] = [k for k in per_arm[name] if k in per_arm[spec["base"]]]
+    data = Path(a.data)
+    test_data = Path(a.test_data) if a.test_data else data
+    for split, root in (("train", data), ("val", data), ("test", test_data)):
+        if not (root / split / "meta.json").exists():
+            fix = ("make one with `python -m legau_min make-data --out DIR --test-instances-per-category 10 ...` "
+                   "or name one with --test-data") if split == "test" else "make one with `python -m legau_min make-data`"  # fmt: skip
+            raise MissingFile(f"{root} has no {split} split ({root / split / 'meta.json'} is missing); {fix}")
+    out = Path(a.out)
+    runs = Path(a.runs) if a.runs else out / "runs"
+    n_test = json.loads((test_data / "test" / "meta.json").read_text()).get("n_samples")
+    study = {"config": a.config, "data": str(data), "test_data": str(test_data), "n_test": n_test, "steps": a.steps,
+             "batch_size": a.batch_size, "val_samples": a.val_samples, "arms": arms, "seeds": per_arm,
+             "resamples": RESAMPLES, "bootstrap_seed": BOOTSTRAP_SEED, "threads_per_run": 1, "parallel": a.parallel,
+             "runs": str(runs), "recipe": f"train.TrainConfig defaults, config {a.config} (small: the shipped recipe)"}  # fmt: skip
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    try:
+        s = run_study(study, runs, out, a.parallel, a.resume, a.overwrite, a.max_minutes)
+    except KeyboardInterrupt:
+        return 130
+    print(format_markdown(s))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
