@@ -129,13 +129,15 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
 
 @torch.no_grad()
 def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: int = 0,
-                  field: bool = False) -> dict:  # fmt: skip
+                  field: bool = False, refine=0) -> dict:  # fmt: skip
     """Predictions for a Batch as numpy: R (B, 3, 3), t (B, 3), size (B, 3), nocs (B, N, 3), and, when the model
     has a field, the Gaussians' surface points (a list of (k_i, 3) canonical centres with opacity >= 0.5), the
     list `empty` (no Gaussian reached 0.5) and, with field=True, the FIELD_KEYS (B,) arrays (`field_view_metrics`).
 
     pose_from: "head" (regressed) or "nocs" (pose_from_nocs on the predicted NOCS clipped to [0, 1], seeded
-    per sample).
+    per sample). refine: steps of test-time refinement through the field (an int, or a refine.RefineConfig),
+    starting from that pose; 0 = none. With refinement `refine_s` (seconds spent refining this batch) and
+    `refined` (B,) bool (the pose moved) are added.
     """
     from .geometry import pose_from_nocs
 
@@ -152,6 +154,20 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
             )
             R.append(Ri), t.append(ti), s.append(si)
         res.update(R=np.stack(R), t=np.stack(t), size=np.stack(s))
+    if refine:
+        from .refine import RefineConfig, refine_pose
+
+        rc = refine if isinstance(refine, RefineConfig) else RefineConfig(steps=int(refine))
+        t0 = time.perf_counter()
+        target = None
+        if rc.w_feature > 0:
+            from .encoder import feature_targets, load_feature_pca
+
+            target = feature_targets(model.image_encoder, load_feature_pca(model.cfg.image_encoder), b.rgb,
+                                     out_hw=(rc.resolution, rc.resolution))  # fmt: skip
+        r = refine_pose(out, b, res["R"], res["t"], res["size"], rc, target)
+        res.update(R=r["R"].numpy(), t=r["t"].numpy(), size=r["size"].numpy(), refined=r["improved"].numpy(),
+                   refine_s=time.perf_counter() - t0)  # fmt: skip
     if out.means is not None:
         res["surface"], res["empty"] = [], []
         for i in range(len(b)):
@@ -288,23 +304,27 @@ def summarise(per: dict) -> dict:
 
 
 def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | None = None, seed: int = 0,
-                     field_metrics: bool = True) -> dict:  # fmt: skip
+                     field_metrics: bool = True, refine=0) -> dict:  # fmt: skip
     """Score (Batch, image_features or None, instance surfaces (B, 2048, 3) or None) triples.
 
     medoids: {category id: (2048, 3)} shape reference (e.g. canonical_medoid_surfaces()); without it no Chamfer
     is reported. field_metrics: render the field from the supervision views for FIELD_KEYS (models with a
     field; the shipped model's 1,728 Gaussians x 8 views x 120 samples add about 1 s to the 2 s of the rest on
-    one core; False skips it).
-    Returns {"overall", "per_category", "per_sample"} (per_sample: numpy arrays, one entry per sample).
+    one core; False skips it). refine: test-time refinement steps (or a refine.RefineConfig), see predict_batch.
+    Returns {"overall", "per_category", "per_sample"} (per_sample: numpy arrays, one entry per sample), and with
+    refinement "refine_s", the seconds spent refining (batched).
     """
     keys = ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "chamfer_l1", "chamfer_l1_medoid",
             "empty", *FIELD_KEYS, "R", "t", "size", "gt_R", "gt_t", "gt_size", "index")  # fmt: skip
     acc = {k: [] for k in keys}
     medoid_cache = {}
-    n_done = 0
+    n_done, refine_s = 0, 0.0
+    if refine and not model.cfg.use_field:
+        raise BadInput("--refine needs a model with a field (Gaussians to render); this one has use_field=False")
     model.eval()
     for b, feats, surfaces in batches:
-        p = predict_batch(model, b, pose_from, feats, seed=seed + n_done, field=field_metrics)
+        p = predict_batch(model, b, pose_from, feats, seed=seed + n_done, field=field_metrics, refine=refine)
+        refine_s += p.get("refine_s", 0.0)
         e = pose_errors(p["R"], p["t"], p["size"], b.R.numpy(), b.t.numpy(), b.size.numpy(), b.sym)
         acc["category"] += [CATEGORY_NAMES[int(c)] for c in b.category_id]
         acc["sym"] += list(b.sym)
@@ -333,13 +353,15 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
         per.pop("chamfer_l1", None)
     res = summarise(per)
     res["per_sample"] = per
+    if refine:
+        res["refine_s"] = refine_s
     return res
 
 
 def evaluate_indices(model, ds, indices, pose_from: str = "head", features=None, batch_size: int = 32,
-                     medoids: dict | None = None, seed: int = 0, field_metrics: bool = True) -> dict:  # fmt: skip
+                     medoids: dict | None = None, seed: int = 0, field_metrics: bool = True, refine=0) -> dict:  # fmt: skip
     """Score samples `indices` of a LegauDataset split (features: optional cached (n, C, h, w) image features;
-    medoids and field_metrics as in `evaluate_batches`)."""
+    medoids, field_metrics and refine as in `evaluate_batches`)."""
     indices = np.asarray(indices, dtype=np.int64)
     surf = ds.instances["surface"]
 
@@ -350,7 +372,7 @@ def evaluate_indices(model, ds, indices, pose_from: str = "head", features=None,
             f = None if features is None else torch.from_numpy(np.ascontiguousarray(features[idx])).float()
             yield b, f, surf[b.instance_id.numpy()]
 
-    res = evaluate_batches(model, gen(), pose_from, medoids, seed, field_metrics)
+    res = evaluate_batches(model, gen(), pose_from, medoids, seed, field_metrics, refine)
     res["per_sample"]["index"] = indices
     return res
 
@@ -470,6 +492,8 @@ def main(argv=None) -> int:
                     help="split to score: train, val (default, held-out shapes) or test (held-out shapes nobody "
                          "tunes on; make-data --test-instances-per-category writes it)")  # fmt: skip
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"], help="regressed pose or NOCS + Umeyama")
+    ap.add_argument("--refine", type=int, default=0,
+                    help="test-time refinement steps through the field (default 0 = none; README: recommended N)")  # fmt: skip
     ap.add_argument("--json", default=None, help="write the JSON here (and the markdown tables beside it, .md)")
     ap.add_argument("--max-samples", type=int, default=None,
                     help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip
@@ -501,6 +525,7 @@ def main(argv=None) -> int:
     check_int(a.batch_size, "--batch-size", 1)
     check_int(a.threads, "--threads", 1)
     check_int(a.samples, "--samples", 1)
+    check_int(a.refine, "--refine", 0)
     torch.set_num_threads(a.threads)
     ds = None
     if a.nocs_dir:
@@ -509,7 +534,9 @@ def main(argv=None) -> int:
         find_frames(a.nocs_dir)  # before the checkpoint: a wrong folder fails fast
         K = _four_floats(a.intrinsics, "--intrinsics") if a.intrinsics else None
         model, blob = load_checkpoint(a.checkpoint)
-        res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed)
+        if a.refine and not model.cfg.use_field:
+            raise BadInput(f"--refine needs a model with a field (Gaussians to render); {a.checkpoint} has none")
+        res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed, refine=a.refine)
         m = res.pop("meta")
         where = (
             f"{m['instances']} instances in {m['frames']} NOCS-layout frames of {a.nocs_dir}, truth from {m['gt_from']}"
@@ -537,22 +564,29 @@ def main(argv=None) -> int:
         if not paths:
             raise MissingFile(f"no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {a.meshes}")
     model, blob = load_checkpoint(a.checkpoint)
+    if a.refine and not model.cfg.use_field:
+        raise BadInput(f"--refine needs a model with a field (Gaussians to render); {a.checkpoint} has none")
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset
     print(f"medoid shapes of training seeds 0-{MEDOID_SEEDS - 1}: {time.perf_counter() - t0:.1f} s")
     if a.meshes:
         res = evaluate_batches(model, mesh_batches(paths, a.category, a.up, a.front, a.samples, a.seed, a.size,
                                                    a.batch_size), a.pose_from, medoids, a.seed,
-                               not a.no_field_metrics)  # fmt: skip
+                               not a.no_field_metrics, a.refine)  # fmt: skip
         where = f"{len(paths)} meshes in {a.meshes} x {a.samples} poses"
     else:
         idx = np.arange(len(ds))
         if a.max_samples is not None and a.max_samples < len(ds):
             idx = np.unique(np.linspace(0, len(ds) - 1, a.max_samples).round().astype(np.int64))
         res = evaluate_indices(model, ds, idx, a.pose_from, None, a.batch_size, medoids, a.seed,
-                               not a.no_field_metrics)  # fmt: skip
+                               not a.no_field_metrics, a.refine)  # fmt: skip
         where = f"{len(idx)} samples of {ds.root}"
-    res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from}
+    if a.refine:
+        n = res["overall"]["n"]
+        print(f"refinement: {a.refine} steps, {1000 * res['refine_s'] / n:.0f} ms per crop (batches of {a.batch_size})")
+        where += f", refined {a.refine} steps"
+    res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from,
+                   "refine": a.refine}  # fmt: skip
     return _report(res, a, blob, where)
 
 

@@ -306,7 +306,8 @@ def read_frame(prefix: Path, intrinsics=None) -> dict:
     return {"rgb": rgb, "depth": depth, "ids": ids, "nocs": nocs, "K": K, "instances": instances}
 
 
-def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, seed: int = 0, log=print) -> dict:
+def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, seed: int = 0, log=print,
+                      refine: int = 0) -> dict:  # fmt: skip
     """Score `model` on every known-category instance of the NOCS-layout frames under `root`.
 
     Each instance is cropped from its mask and predicted by predict.predict_frame. Returns summarise's
@@ -328,7 +329,7 @@ def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, see
             with warnings.catch_warnings():
                 warnings.simplefilter("ignore")  # dropped depth pixels, off-axis objects: not the scores' business
                 p = predict_frame(model, fr["rgb"], fr["depth"], fr["ids"], fr["K"], cat, instance=inst["instance_id"],
-                                  pose_from=pose_from, seed=seed)  # fmt: skip
+                                  pose_from=pose_from, seed=seed, refine=refine)  # fmt: skip
             per["rot_deg"].append(float(rotation_error_deg(p.R[None], inst["R"][None], [sym])[0]))
             per["trans_cm"].append(float(translation_error_cm(p.t[None], inst["t"][None])[0]))
             if inst["size"] is None:

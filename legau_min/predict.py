@@ -56,6 +56,8 @@ class Prediction:
     gaussians: dict | None  # means (K, 3), quats (K, 4), scales (K, 3), opacities (K,), colors (K, 3),
     # features (K, C_f) or None, all canonical; None when the model has no field
     crop: dict | None = None  # predict_frame only: the crop taken from the frame, {"x0", "y0", "side", "K"}
+    refine: int = 0  # test-time refinement steps through the field applied to the pose (0 = none)
+    refined: bool = False  # the refinement moved the pose (False: the fit never improved, or refine = 0)
 
 
 def _as_array(x, name: str) -> np.ndarray:
@@ -170,13 +172,15 @@ def load_model(model_or_path):
 
 @torch.no_grad()
 def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head", seed: int = 0,
-            check_principal_point: bool = True) -> Prediction:  # fmt: skip
+            check_principal_point: bool = True, refine: int = 0) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of the object in one RGB-D crop (see the module docstring).
 
     model: a LEGAU module or a checkpoint path; rgb (H, W, 3) uint8 or float [0, 1]; depth (H, W) metres (0 or
     NaN = no measurement); mask (H, W) bool; K (3, 3) crop intrinsics; category: a registry name.
     pose_from: "head" or "nocs". seed: which points are drawn (and the RANSAC of pose_from="nocs").
     check_principal_point: see check_inputs (predict_frame turns it off for the crops it makes).
+    refine: steps of test-time refinement through the field (refine.refine_pose: the crop's own Gaussians
+    rendered at the pose and matched to its mask; 0 = none). A model without a field refuses refine > 0.
     """
     from .geometry import pose_from_nocs
     from .text import category_text_embeddings
@@ -184,6 +188,8 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     if pose_from not in ("head", "nocs"):
         raise BadInput(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
     model = load_model(model)
+    if refine and not model.cfg.use_field:
+        raise BadInput("--refine needs a model with a field (Gaussians to render); this one has use_field=False")
     rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
     pts, uv, n_valid, n_dropped = sample_points(depth, mask, K, model.cfg.n_points, seed)
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
@@ -196,12 +202,22 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     else:
         # NOCS live in the unit cube; an untrained or unsure head may step outside it, which the fit rejects
         R, t, size, _, _ = pose_from_nocs(np.clip(nocs, 0.0, 1.0), pts, seed=seed)
+    refined = False
+    if refine:
+        from .refine import RefineConfig, refine_pose
+
+        d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+        obs = SimpleNamespace(depth=f32(np.clip(d, 0, None))[None], mask=torch.as_tensor(np.asarray(mask, bool))[None, None],
+                              K=f32(K))  # fmt: skip
+        r = refine_pose(out, obs, f32(R), f32(t), f32(size), RefineConfig(steps=int(refine)))
+        R, t, size = (r[k][0].double().numpy() for k in ("R", "t", "size"))
+        refined = bool(r["improved"][0])
     g = None
     if out.means is not None:
         g = {k: (getattr(out, k)[0].numpy() if getattr(out, k) is not None else None)
              for k in ("means", "quats", "scales", "opacities", "colors", "features")}  # fmt: skip
     return Prediction(category, np.asarray(R), np.asarray(t), np.asarray(size), pose_from, nocs, pts, uv,
-                      n_valid, n_dropped, g)  # fmt: skip
+                      n_valid, n_dropped, g, refine=int(refine), refined=refined)  # fmt: skip
 
 
 # --- full RGB-D frames ------------------------------------------------------------------------------------
@@ -328,7 +344,7 @@ def frame_inputs(rgb, depth, mask, K, depth_scale: float = 1.0, instance: int | 
 
 def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: float = 1.0,
                   instance: int | None = None, k_convention: str = "opencv", pose_from: str = "head", seed: int = 0,
-                  crop_size: int = 64, context: float = CROP_CONTEXT) -> Prediction:  # fmt: skip
+                  crop_size: int = 64, context: float = CROP_CONTEXT, refine: int = 0) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of one object in a full RGB-D frame.
 
     The inputs follow the sensors' conventions (frame_inputs: uint8/uint16/float rgb, depth x depth_scale in
@@ -336,7 +352,7 @@ def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: flo
     object is cropped by the crop rule (crop_box: a square centred on the mask's bounding box, CROP_CONTEXT =
     1.5 x its longer side), resized to crop_size (the model's training crop, 64) nearest-neighbour, with the
     crop's K from geometry.crop_intrinsics, and predicted as `predict` does. R, t and size are in the frame's
-    camera, metres (the crop is the same camera, so no change of frame is needed). `crop` holds x0, y0, side
+    camera, metres (the crop is the same camera, so no change of frame is needed). refine: as in `predict`. `crop` holds x0, y0, side
     (frame pixels, pixel (i, j) covering [i, i + 1) x [j, j + 1)) and the crop's K (this project's convention).
     """
     rgb, depth, mask, K = frame_inputs(rgb, depth, mask, K, depth_scale, instance, k_convention)
@@ -347,7 +363,7 @@ def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: flo
         warnings.warn(f"the object is {pp_sides:.1f} crop sides off the optical axis (training crops: at most "
                       "2.7): small and far from the image centre, outside the training distribution", stacklevel=2)  # fmt: skip
     pred = predict(model, c["rgb"], c["depth"], c["mask"], c["K"], category, pose_from=pose_from, seed=seed,
-                   check_principal_point=False)  # fmt: skip
+                   check_principal_point=False, refine=refine)  # fmt: skip
     pred.crop = {k: c[k] for k in ("x0", "y0", "side", "K")}
     return pred
 
@@ -550,10 +566,14 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"],
                     help="the regressed pose (default) or NOCS + RANSAC Umeyama")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="which points are drawn, and the RANSAC's seed (default 0)")
+    ap.add_argument("--refine", type=int, default=0,
+                    help="test-time refinement steps through the field (default 0 = none; README: recommended N)")  # fmt: skip
     ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
     a = ap.parse_args(argv)
+    if a.refine < 0:
+        raise BadInput(f"--refine must be an integer >= 0, got {a.refine}")
     torch.set_num_threads(1)
     truth, frame = None, None
     if a.rgb:
@@ -563,7 +583,7 @@ def main(argv=None) -> int:
         rgb, depth, mask = (read_image(getattr(a, k), f"--{k}") for k in ("rgb", "depth", "mask"))
         K = parse_intrinsics(a.intrinsics)
         p = predict_frame(a.checkpoint, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
-                          instance=a.instance, pose_from=a.pose_from, seed=a.seed)  # fmt: skip
+                          instance=a.instance, pose_from=a.pose_from, seed=a.seed, refine=a.refine)  # fmt: skip
         category, frame = a.category, (rgb, opencv_to_ours(K))
     else:
         if a.input:
@@ -592,15 +612,18 @@ def main(argv=None) -> int:
             if a.category is not None and a.category != category:
                 raise BadInput(f"sample {a.index} is a {category}, not a {a.category}")
             truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"]}
-        p = predict(a.checkpoint, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
+        p = predict(a.checkpoint, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed, refine=a.refine)
     np.set_printoptions(precision=4, suppress=True)
-    print(f"{category}: pose from {p.pose_from}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
+    how = f", refined {p.refine} steps ({'moved' if p.refined else 'unchanged: no better fit'})" if p.refine else ""
+    print(f"{category}: pose from {p.pose_from}{how}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
     print(f"  R =\n{p.R}\n  t (m) = {p.t}\n  size (m) = {p.size}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
     rec = {
         "category": category,
         "pose_from": p.pose_from,
+        "refine": p.refine,
+        "refined": p.refined,
         "R": p.R.tolist(),
         "t": p.t.tolist(),
         "size": p.size.tolist(),

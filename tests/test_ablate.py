@@ -1,0 +1,114 @@
+"""The ablation study command (ablate.py): the statistics by hand, the bad inputs, and a tiny study end to end
+(2 arms x 2 seeds x 3 steps) with its schema and --resume."""
+
+import json
+
+import numpy as np
+import pytest
+
+from legau_min import data
+from legau_min.ablate import arm_spec, instance_rates, main, paired_bootstrap
+from legau_min.errors import BadInput, MissingFile
+
+
+def _samples(rot, cm, inst, cat, hv=None):
+    n = len(rot)
+    return {"rot_deg": np.asarray(rot, float), "trans_cm": np.asarray(cm, float), "instance": np.asarray(inst),
+            "category": np.asarray(cat), "handle_visible": np.ones(n, bool) if hv is None else np.asarray(hv)}  # fmt: skip
+
+
+def test_instance_rates_pool_samples_and_seeds_per_instance():
+    s0 = _samples([3, 12, 4, 4], [1, 1, 6, 1], [0, 0, 1, 2], ["can", "can", "mug", "mug"], [True, True, False, True])
+    s1 = _samples([3, 3, 3, 20], [1, 1, 1, 1], [0, 0, 1, 2], ["can", "can", "mug", "mug"], [True, True, False, True])
+    r = instance_rates([s0, s1], "10deg5cm")
+    assert r == {0: ("can", 3 / 4), 1: ("mug", 1 / 2), 2: ("mug", 1 / 2)}
+    assert instance_rates([s0, s1], "5deg2cm", "mug (handle visible)") == {2: ("mug", 1 / 2)}  # instance 1 hidden
+    assert instance_rates([s0, s1], "10deg5cm", "can") == {0: ("can", 3 / 4)}
+
+
+def test_the_paired_bootstrap_is_stratified_by_category_and_centred_on_the_observed_difference():
+    rng = np.random.default_rng(1)
+    base = {i: ("can" if i < 30 else "mug", float(rng.uniform())) for i in range(60)}
+    shift = {i: 0.1 if i < 30 else -0.05 for i in range(60)}
+    arm = {i: (c, v + shift[i]) for i, (c, v) in base.items()}
+    lo, mid, hi = paired_bootstrap(arm, base)
+    assert abs(mid - (0.1 - 0.05) / 2) < 1e-12 and lo == pytest.approx(mid) and hi == pytest.approx(mid)
+    # noisy differences: the interval's half-width is close to 1.96 standard errors of the category-mean estimate
+    noise = {i: float(rng.normal(0, 0.2)) for i in range(60)}
+    arm = {i: (c, v + noise[i]) for i, (c, v) in base.items()}
+    lo, mid, hi = paired_bootstrap(arm, base)
+    d = np.array([noise[i] for i in range(60)])
+    assert mid == pytest.approx((d[:30].mean() + d[30:].mean()) / 2)
+    se = 0.5 * np.sqrt(d[:30].var() / 30 + d[30:].var() / 30)
+    assert (hi - lo) / 2 == pytest.approx(1.96 * se, rel=0.1)
+    assert paired_bootstrap(arm, base) == [lo, mid, hi]  # a fixed seed: the same interval every time
+
+
+def test_arm_names():
+    assert arm_spec("no_field")["model"] == {"use_field": False}
+    assert arm_spec("full_refine10") == {"kind": "derived", "arm": "full_refine10", "base": "full", "pose_from": "head",
+                                         "refine": 10}  # fmt: skip
+    with pytest.raises(BadInput, match="unknown arm 'nofield'"):
+        arm_spec("nofield")
+    with pytest.raises(BadInput, match="needs a field"):
+        arm_spec("no_field_refine10")
+
+
+@pytest.fixture(scope="module")
+def tiny_data(tmp_path_factory):
+    root = tmp_path_factory.mktemp("abl") / "d"
+    data.make_dataset(root, ["can", "mug"], 2, 2, 1, 2, seed=0, progress=False, test_instances_per_category=2,
+                      test_samples_per_instance=2)  # fmt: skip
+    return root
+
+
+def test_bad_study_options_are_named(tiny_data, tmp_path):
+    base = ["--config", "tiny", "--data", str(tiny_data), "--out", str(tmp_path / "o"), "--steps", "3"]
+    with pytest.raises(BadInput, match="unknown arm 'fullx'"):
+        main([*base, "--arms", "fullx"])
+    with pytest.raises(BadInput, match="too small for one training step"):
+        main([*base, "--max-minutes", "0.01"])
+    with pytest.raises(BadInput, match="add full to --arms"):
+        main([*base, "--arms", "no_field,nocs_pose"])
+    no_val = tmp_path / "nv"
+    (no_val / "train").mkdir(parents=True)
+    (no_val / "train" / "meta.json").write_text("{}")
+    with pytest.raises(MissingFile, match="has no val split"):
+        main([*base, "--data", str(no_val)])
+
+
+def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data, tmp_path, capsys):
+    out = tmp_path / "o"
+    argv = ["--config", "tiny", "--data", str(tiny_data), "--out", str(out), "--arms", "full,no_field", "--seeds", "0,1",
+            "--steps", "3", "--val-samples", "2"]  # fmt: skip
+    assert main(argv) == 0
+    s = json.loads((out / "ablation.json").read_text())
+    assert s["config"]["steps"] == 3 and s["config"]["seeds"] == {"full": [0, 1], "no_field": [0, 1]}
+    assert s["config"]["data"] == str(tiny_data) and s["config"]["batch_size"] == 16
+    for arm in ("full", "no_field"):
+        a = s["arms"][arm]
+        assert set(a["seeds"]) == {"0", "1"}
+        for r in a["seeds"].values():
+            assert {"overall", "per_category", "wall_s", "step_s"} <= set(r)
+            assert 0 <= r["overall"]["10deg5cm"] <= 1 and r["step_s"] > 0
+        for k in ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm"):
+            vals = [r["overall"][k] for r in a["seeds"].values()]
+            assert a["mean"][k] == pytest.approx(np.mean(vals)) and a["std"][k] == pytest.approx(np.std(vals, ddof=1))
+    assert "silhouette_iou" in s["arms"]["full"]["mean"] and "silhouette_iou" not in s["arms"]["no_field"]["mean"]
+    lo, mid, hi = s["deltas"]["no_field"]["10deg5cm"]
+    full = np.mean([r["overall"]["10deg5cm"] for r in s["arms"]["full"]["seeds"].values()])
+    nof = np.mean([r["overall"]["10deg5cm"] for r in s["arms"]["no_field"]["seeds"].values()])
+    assert lo <= mid <= hi and mid == pytest.approx(nof - full)  # equal samples per instance: the pooled difference
+    assert (out / "ablation.md").read_text().startswith("# Ablation: 3 steps")
+    assert (out / "ablation.png").stat().st_size > 10_000
+    runs = out / "runs"
+    stamps = {p: p.stat().st_mtime_ns for p in runs.glob("*/seed*/result.json")}
+    assert len(stamps) == 4
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    assert "4 finished run(s) skipped" in capsys.readouterr().out
+    assert {p: p.stat().st_mtime_ns for p in runs.glob("*/seed*/result.json")} == stamps
+    with pytest.raises(BadInput, match="already holds a run"):
+        main(argv)
+    with pytest.raises(BadInput, match="stale run of other settings"):
+        main([*argv[:-4], "--steps", "4", "--val-samples", "2", "--resume"])
