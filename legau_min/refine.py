@@ -99,13 +99,15 @@ def _pruned_gaussians(out, opacity_min: float) -> tuple:
     return take(out.means), take(out.quats), take(out.scales), op
 
 
-def refine_pose(out, batch, R0, t0, size0, rc: RefineConfig | None = None, feature_target=None) -> dict:
+def refine_pose(out, batch, R0, t0, size0, rc: RefineConfig | None = None, feature_target=None,
+                trace: bool = False) -> dict:  # fmt: skip
     """Refine poses of a batch by render and compare through its predicted field.
 
     out: the model's LEGAUOutput for `batch` (needs its Gaussians); R0 (B, 3, 3), t0 (B, 3), size0 (B, 3) the
     starting pose (metres). feature_target (B, C_f, res, res): the frozen encoder's PCA features of the crop
     (needed when rc.w_feature > 0: `encoder.feature_targets(encoder, pca, batch.rgb, (res, res))`). Returns {"R", "t", "size"} (float32 tensors of the best iterate), "loss" (steps + 1,
-    B) the loss of every iterate (row 0: the start), "improved" (B,) bool (the returned pose is not the start).
+    B) the loss of every iterate (row 0: the start), "improved" (B,) bool (the returned pose is not the start),
+    and with trace=True "trace": the (R, t, size) of every iterate (a list of steps + 1 triples).
     """
     from .splat import rasterize
 
@@ -172,8 +174,12 @@ def refine_pose(out, batch, R0, t0, size0, rc: RefineConfig | None = None, featu
     with torch.enable_grad():
         best_loss = torch.full((B,), float("inf"), dtype=torch.float32)
         best_p = torch.zeros(B, 7, dtype=torch.float32)
-        history = []
+        history, poses = [], []
         for i in range(rc.steps + 1):
+            if trace:
+                with torch.no_grad():
+                    R_i, t_i, s_i = pose(p)
+                    poses.append((R_i.float(), t_i.float(), (size0 * s_i[:, None]).float()))
             with torch.set_grad_enabled(i < rc.steps):
                 loss = loss_of(p)
             lv = loss.detach()
@@ -187,8 +193,11 @@ def refine_pose(out, batch, R0, t0, size0, rc: RefineConfig | None = None, featu
             loss.sum().backward()
             opt.step()
     R, t, s = pose(best_p)
-    return {"R": R.float(), "t": t.float(), "size": (size0 * s[:, None]).float(), "loss": torch.stack(history),
-            "improved": (best_p != 0).any(1)}  # fmt: skip
+    res = {"R": R.float(), "t": t.float(), "size": (size0 * s[:, None]).float(), "loss": torch.stack(history),
+           "improved": (best_p != 0).any(1)}  # fmt: skip
+    if trace:
+        res["trace"] = poses
+    return res
 
 
 __all__ = ["RefineConfig", "refine_pose", "so3_exp"]
