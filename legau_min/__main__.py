@@ -26,6 +26,7 @@ COMMANDS = {
     "train": ("legau_min.train", "main", "train LEGAU (AdamW, cosine, checkpoints, validation, --resume)"),
     "bench-train": ("legau_min.train", "bench_main", "time a whole training step and its phases"),
     "ablate": ("legau_min.ablate", "main", "the ablation study: arms x seeds, trained, scored on test, bootstrapped"),
+    "bench-refine": ("legau_min.refine", "bench_main", "time per crop of test-time refinement (N = 0, 10, 30)"),
     "eval": ("legau_min.evaluate", "main", "pose and shape metrics of a checkpoint on held-out data"),
     "export-nocs": (
         "legau_min.nocs_format",

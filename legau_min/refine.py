@@ -201,3 +201,49 @@ def refine_pose(out, batch, R0, t0, size0, rc: RefineConfig | None = None, featu
 
 
 __all__ = ["RefineConfig", "refine_pose", "so3_exp"]
+
+
+def bench_main(argv=None) -> int:
+    """`python -m legau_min bench-refine`: the time refinement adds per crop, batch 1 and batched, 1 thread."""
+    import statistics
+    import time
+
+    import numpy as np
+
+    from .data import SAMPLES_DIR, LegauDataset
+    from .errors import ArgumentParser, check_int
+    from .evaluate import predict_batch
+    from .train import SHIPPED_CHECKPOINT, load_checkpoint
+
+    ap = ArgumentParser(prog="python -m legau_min bench-refine", description=bench_main.__doc__)
+    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
+    ap.add_argument("--steps", default="0,10,30", help="refinement steps to time (default %(default)s)")
+    ap.add_argument("--crops", type=int, default=20, help="held-out crops timed one by one (default %(default)s)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    a = ap.parse_args(argv)
+    check_int(a.crops, "--crops", 1)
+    check_int(a.threads, "--threads", 1)
+    torch.set_num_threads(a.threads)
+    model, _ = load_checkpoint(a.checkpoint)
+    ds = LegauDataset(SAMPLES_DIR, "val")
+    idx = np.linspace(0, len(ds) - 1, a.crops).round().astype(np.int64)
+    batch32 = ds.batch(idx[:32] if len(idx) >= 32 else np.arange(min(32, len(ds))))
+    print(f"{a.checkpoint}, {a.threads} thread(s); medians over {a.crops} held-out crops, after one warm-up each")
+    base = None
+    for n in (int(x) for x in a.steps.split(",")):
+        times = []
+        for i in idx:
+            b = ds.batch([int(i)])
+            predict_batch(model, b, refine=n)  # warm-up (allocator, first-call paths)
+            t0 = time.perf_counter()
+            predict_batch(model, b, refine=n)
+            times.append(time.perf_counter() - t0)
+        med = statistics.median(times)
+        base = med if base is None and n == 0 else base
+        t0 = time.perf_counter()
+        predict_batch(model, batch32, refine=n)
+        per = (time.perf_counter() - t0) / len(batch32)
+        extra = f", {1000 * (med - base):.0f} ms more than N = 0" if base is not None and n else ""
+        print(f"N = {n:2d}: {1000 * med:6.0f} ms per crop alone{extra}; {1000 * per:.0f} ms per crop in a batch of "
+              f"{len(batch32)}")  # fmt: skip
+    return 0
