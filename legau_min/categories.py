@@ -78,24 +78,24 @@ def sample_symmetry(name: str, handle_visible: bool = True) -> str:
     return cat.sym
 
 
-_MEAN_SIZE_CACHE: dict[str, np.ndarray] = {}
+MEAN_SIZES: dict[str, tuple[float, float, float]] = {
+    "bottle": (0.09489561950666783, 0.2222418762532203, 0.09489561950666783),
+    "bowl": (0.1301169696905736, 0.04639386093722622, 0.1301169696905736),
+    "camera": (0.11698626381285285, 0.08810127058494324, 0.10326404145106448),
+    "can": (0.07977490473226737, 0.10416634053062444, 0.07977490473226737),
+    "laptop": (0.2887744441328923, 0.17889676408515784, 0.27777076121294675),
+    "mug": (0.10000740359724791, 0.08168388724879026, 0.07544192008241433),
+}
+"""name -> mean metric bounding-box size (x, y, z) in metres of the category's training shapes: the mean
+extents of `shapes.make_object(name, seed)` for seeds 0-15, times the middle of its diagonal range
+(`shapes.measured_mean_size` recomputes it; tests/test_shapes.py checks the two agree). A table, not a
+computation, so that building a model (its size head predicts a residual from these) builds no meshes."""
 
 
-def mean_size(name: str, n_instances: int = 16) -> np.ndarray:
-    """Mean metric bounding-box size (3,) in metres of a category's training instances.
-
-    Computed (and cached) from the first `n_instances` training shapes at the middle of the diagonal range,
-    so it always agrees with the shapes the generator makes.
-    """
-    key = f"{name}:{n_instances}"
-    if key not in _MEAN_SIZE_CACHE:
-        from .shapes import make_object  # late import: shapes needs trimesh, the registry does not
-
-        cat = get_category(name)
-        diag = float(np.mean(cat.diag_range))
-        ext = np.stack([make_object(name, s).extents for s in range(n_instances)])
-        _MEAN_SIZE_CACHE[key] = ext.mean(0) * diag
-    return _MEAN_SIZE_CACHE[key].copy()
+def mean_size(name: str) -> np.ndarray:
+    """Mean metric bounding-box size (3,) in metres of a category's training instances (MEAN_SIZES)."""
+    get_category(name)
+    return np.array(MEAN_SIZES[name])
 
 
 def mean_sizes() -> np.ndarray:

@@ -26,7 +26,7 @@ from .files import atomic_write
 
 
 def main(argv=None) -> int:
-    from .train import SHIPPED_CHECKPOINT
+    from .checkpoints import SHIPPED_CHECKPOINT
 
     ap = ArgumentParser(prog="python -m legau_min demo", description=__doc__.split("\n\n")[0])
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
@@ -109,10 +109,10 @@ def model_demo(a) -> int:
     import torch
 
     from .categories import CATEGORY_NAMES, sample_symmetry
+    from .checkpoints import load_checkpoint
     from .data import DEPTH_UNIT, NOCS_UNIT, SAMPLES_DIR, LegauDataset
     from .metrics import iou_3d, rotation_error_deg, translation_error_cm
     from .predict import predict, prediction_figure, save_figure
-    from .train import load_checkpoint
 
     torch.set_num_threads(1)
     model, blob = load_checkpoint(a.checkpoint)

@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import json
 import time
+import warnings
 from functools import lru_cache
 from pathlib import Path
 
@@ -36,7 +37,7 @@ import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES
-from .errors import ArgumentParser, BadInput, MissingFile, check_int
+from .errors import ArgumentParser, BadInput, check_int
 from .files import atomic_write
 from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
 
@@ -412,9 +413,6 @@ def write_results(res: dict, path, title: str = "") -> None:
             f.write(text)
 
 
-MESH_EXTENSIONS = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
-"""The mesh files `--meshes` folders are read for (trimesh's formats)."""
-
 # --- the user's own meshes --------------------------------------------------------------------------------
 
 
@@ -455,13 +453,73 @@ def mesh_batches(
         yield collate(items), None, np.stack(surfaces)
 
 
+# --- frames in the NOCS layout (nocs_format.py reads them) ------------------------------------------
+
+
+def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, seed: int = 0, log=print) -> dict:
+    """Score `model` on every known-category instance of the NOCS-layout frames under `root`.
+
+    The frames are read by nocs_format.read_frame; each instance is cropped from its mask and predicted by predict.predict_frame. Returns summarise's
+    {"overall", "per_category"} plus "per_sample" and "meta" {"frames", "instances", "gt_from", "iou"}; without
+    pose files (ground truth from the coord fit) the IoU metrics are left out.
+    """
+    from .categories import sample_symmetry
+    from .errors import UserError
+    from .metrics import iou_3d, rotation_error_deg, translation_error_cm
+    from .nocs_format import CLASS_IDS, FRONT_ESTABLISHED, find_frames, read_frame
+    from .predict import predict_frame
+
+    frames = find_frames(root)
+    per = {k: [] for k in ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "R", "t", "size",
+                           "gt_R", "gt_t", "frame", "instance_id")}  # fmt: skip
+    has_size = True
+    for prefix in frames:
+        fr = read_frame(prefix, intrinsics)
+        for inst in fr["instances"]:
+            cat, sym = inst["category"], sample_symmetry(inst["category"], inst["handle_visible"])
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # dropped depth pixels, off-axis objects: not the scores' business
+                p = predict_frame(model, fr["rgb"], fr["depth"], fr["ids"], fr["K"], cat, instance=inst["instance_id"],
+                                  pose_from=pose_from, seed=seed)  # fmt: skip
+            per["rot_deg"].append(float(rotation_error_deg(p.R[None], inst["R"][None], [sym])[0]))
+            per["trans_cm"].append(float(translation_error_cm(p.t[None], inst["t"][None])[0]))
+            if inst["size"] is None:
+                has_size = False
+                per["iou"].append(0.0)
+            else:
+                per["iou"].append(float(np.atleast_1d(iou_3d(p.R[None], p.t[None], p.size[None], inst["R"][None],
+                                                             inst["t"][None], inst["size"][None], sym=[sym]))[0]))  # fmt: skip
+            for k, v in (("category", cat), ("sym", sym), ("handle_visible", inst["handle_visible"]), ("R", p.R),
+                         ("t", p.t), ("size", p.size), ("gt_R", inst["R"]), ("gt_t", inst["t"]),
+                         ("frame", prefix.name), ("instance_id", inst["instance_id"])):  # fmt: skip
+                per[k].append(v)
+    if not per["category"]:
+        raise UserError(f"--nocs-dir: no instance of a known category ({', '.join(CLASS_IDS)}) in {root}")
+    per = {k: np.asarray(v) for k, v in per.items()}
+    res = summarise(per)
+    if not has_size:  # a coord fit sees only the visible part: its size, and so any IoU, would be wrong
+        for m in [res["overall"], *res["per_category"].values()]:
+            for k in [k for k in m if "IoU" in k or k == "iou_mean"]:
+                del m[k]
+    gt_from = "pose files" if has_size else "coord-map fits (no pose files: IoU left out)"
+    unsure = sorted({c for c in per["category"].tolist() if not FRONT_ESTABLISHED[c]})
+    res["per_sample"] = per
+    res["meta"] = {"frames": len(frames), "instances": int(len(per["category"])), "gt_from": gt_from,
+                   "iou": has_size}  # fmt: skip
+    if not has_size and unsure:
+        res["meta"]["caveat"] = (f"{', '.join(unsure)}: NOCS's canonical front for these could not be established; "
+                                 "their rotation errors assume it equals this project's (README)")  # fmt: skip
+        log(f"note: {res['meta']['caveat']}")
+    return res
+
+
 # --- command line -----------------------------------------------------------------------------------------
 
 
 def main(argv=None) -> int:
     """`python -m legau_min eval`: pose and shape metrics of a checkpoint on held-out instances or your meshes."""
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
     from .data import SAMPLES_DIR, LegauDataset
-    from .train import SHIPPED_CHECKPOINT, load_checkpoint
 
     ap = ArgumentParser(prog="python -m legau_min eval", description=main.__doc__)
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
@@ -504,7 +562,7 @@ def main(argv=None) -> int:
     torch.set_num_threads(a.threads)
     ds = None
     if a.nocs_dir:
-        from .nocs_format import _four_floats, evaluate_nocs_dir, find_frames
+        from .nocs_format import _four_floats, find_frames
 
         find_frames(a.nocs_dir)  # before the checkpoint: a wrong folder fails fast
         K = _four_floats(a.intrinsics, "--intrinsics") if a.intrinsics else None
@@ -531,11 +589,9 @@ def main(argv=None) -> int:
             get_category(a.category)
         except ValueError as e:
             raise BadInput(f"--category: {e}") from e
-        if not Path(a.meshes).is_dir():
-            raise MissingFile(f"--meshes: no folder {a.meshes}")
-        paths = sorted(p for p in Path(a.meshes).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
-        if not paths:
-            raise MissingFile(f"no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {a.meshes}")
+        from .shapes import mesh_files
+
+        paths = mesh_files(a.meshes)
     model, blob = load_checkpoint(a.checkpoint)
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset

@@ -1,7 +1,8 @@
 """The training losses of LEGAU (paper section "Training Objectives"), batched, differentiable, in torch.
 
 In reading order:
-- `nocs_loss`: Smooth-L1 on NOCS, symmetry-aware (the best rotation about y has a closed form).
+- `nocs_loss`: Smooth-L1 on NOCS, symmetry-aware (the best rotation about y has a closed form), and
+  `nocs_error`, the per-point L1 of the same residual.
 - `rotation_loss`, `translation_loss`, `size_loss` (and `pose_losses`): L1 on 6D rotation, t and size.
 - `ssim`: a torch SSIM equal to scikit-image's Wang et al. (2004) settings; `rgb_losses`: L1 + (1 - SSIM).
 - `depth_loss`: masked L1 on rendered depth, canonical units; `silhouette_loss`: L1 of alpha against the mask.
@@ -76,6 +77,22 @@ def rotate_nocs_y(nocs: torch.Tensor, theta: torch.Tensor) -> torch.Tensor:
     return torch.stack([c * x + s * z, y, -s * x + c * z], -1) + 0.5
 
 
+def symmetric_target(pred_nocs: torch.Tensor, gt_nocs: torch.Tensor, cone: torch.Tensor, mask=None) -> torch.Tensor:
+    """The NOCS target (B, N, 3) a prediction is scored against: the ground truth, turned about y by
+    `best_y_angle` for the samples whose `cone` (B,) bool is set (y-symmetric: every such turn is correct)."""
+    if not cone.any():
+        return gt_nocs
+    theta = best_y_angle(pred_nocs, gt_nocs, mask)
+    return torch.where(cone[:, None, None], rotate_nocs_y(gt_nocs, theta), gt_nocs)
+
+
+def nocs_error(pred_nocs: torch.Tensor, gt_nocs: torch.Tensor, cone: torch.Tensor, mask=None) -> torch.Tensor:
+    """Per-point symmetry-aware L1 NOCS error (B, N): mean |pred - target| over the 3 coordinates, with
+    `symmetric_target`'s target. What the image encoder's pretraining and its linear probe score; the NOCS
+    head's loss (`nocs_loss`) is the Smooth-L1 of the same residual."""
+    return (pred_nocs - symmetric_target(pred_nocs, gt_nocs, cone, mask)).abs().mean(-1)
+
+
 def nocs_loss(
     pred_nocs: torch.Tensor,
     gt_nocs: torch.Tensor,
@@ -98,10 +115,7 @@ def nocs_loss(
             f"pred_nocs and gt_nocs must both be (B, N, 3), got {tuple(pred_nocs.shape)} and {tuple(gt_nocs.shape)}"
         )
     cone = _check_sym(sym, pred_nocs.shape[0]).to(pred_nocs.device)
-    target = gt_nocs
-    if cone.any():
-        theta = best_y_angle(pred_nocs, gt_nocs, mask)
-        target = torch.where(cone[:, None, None], rotate_nocs_y(gt_nocs, theta), gt_nocs)
+    target = symmetric_target(pred_nocs, gt_nocs, cone, mask)
     err = F.smooth_l1_loss(pred_nocs, target, reduction="none", beta=beta)
     if mask is None:
         return err.mean()

@@ -28,13 +28,12 @@ identity for them, and their rotation errors on NOCS's own data are reported wit
 from __future__ import annotations
 
 import json
-import warnings
 from pathlib import Path
 
 import numpy as np
 
-from .categories import CATEGORY_NAMES, get_category, sample_symmetry
-from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
+from .categories import CATEGORY_NAMES, get_category
+from .errors import ArgumentParser, BadFile, BadInput, MissingFile, check_int
 from .files import atomic_write
 
 CLASS_IDS = {"bottle": 1, "bowl": 2, "camera": 3, "can": 4, "laptop": 5, "mug": 6}  # NOCS's synset order
@@ -306,61 +305,6 @@ def read_frame(prefix: Path, intrinsics=None) -> dict:
     return {"rgb": rgb, "depth": depth, "ids": ids, "nocs": nocs, "K": K, "instances": instances}
 
 
-def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, seed: int = 0, log=print) -> dict:
-    """Score `model` on every known-category instance of the NOCS-layout frames under `root`.
-
-    Each instance is cropped from its mask and predicted by predict.predict_frame. Returns summarise's
-    {"overall", "per_category"} plus "per_sample" and "meta" {"frames", "instances", "gt_from", "iou"}; without
-    pose files (ground truth from the coord fit) the IoU metrics are left out.
-    """
-    from .evaluate import summarise
-    from .metrics import iou_3d, rotation_error_deg, translation_error_cm
-    from .predict import predict_frame
-
-    frames = find_frames(root)
-    per = {k: [] for k in ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "R", "t", "size",
-                           "gt_R", "gt_t", "frame", "instance_id")}  # fmt: skip
-    has_size = True
-    for prefix in frames:
-        fr = read_frame(prefix, intrinsics)
-        for inst in fr["instances"]:
-            cat, sym = inst["category"], sample_symmetry(inst["category"], inst["handle_visible"])
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # dropped depth pixels, off-axis objects: not the scores' business
-                p = predict_frame(model, fr["rgb"], fr["depth"], fr["ids"], fr["K"], cat, instance=inst["instance_id"],
-                                  pose_from=pose_from, seed=seed)  # fmt: skip
-            per["rot_deg"].append(float(rotation_error_deg(p.R[None], inst["R"][None], [sym])[0]))
-            per["trans_cm"].append(float(translation_error_cm(p.t[None], inst["t"][None])[0]))
-            if inst["size"] is None:
-                has_size = False
-                per["iou"].append(0.0)
-            else:
-                per["iou"].append(float(np.atleast_1d(iou_3d(p.R[None], p.t[None], p.size[None], inst["R"][None],
-                                                             inst["t"][None], inst["size"][None], sym=[sym]))[0]))  # fmt: skip
-            for k, v in (("category", cat), ("sym", sym), ("handle_visible", inst["handle_visible"]), ("R", p.R),
-                         ("t", p.t), ("size", p.size), ("gt_R", inst["R"]), ("gt_t", inst["t"]),
-                         ("frame", prefix.name), ("instance_id", inst["instance_id"])):  # fmt: skip
-                per[k].append(v)
-    if not per["category"]:
-        raise UserError(f"--nocs-dir: no instance of a known category ({', '.join(CLASS_IDS)}) in {root}")
-    per = {k: np.asarray(v) for k, v in per.items()}
-    res = summarise(per)
-    if not has_size:  # a coord fit sees only the visible part: its size, and so any IoU, would be wrong
-        for m in [res["overall"], *res["per_category"].values()]:
-            for k in [k for k in m if "IoU" in k or k == "iou_mean"]:
-                del m[k]
-    gt_from = "pose files" if has_size else "coord-map fits (no pose files: IoU left out)"
-    unsure = sorted({c for c in per["category"].tolist() if not FRONT_ESTABLISHED[c]})
-    res["per_sample"] = per
-    res["meta"] = {"frames": len(frames), "instances": int(len(per["category"])), "gt_from": gt_from,
-                   "iou": has_size}  # fmt: skip
-    if not has_size and unsure:
-        res["meta"]["caveat"] = (f"{', '.join(unsure)}: NOCS's canonical front for these could not be established; "
-                                 "their rotation errors assume it equals this project's (README)")  # fmt: skip
-        log(f"note: {res['meta']['caveat']}")
-    return res
-
-
 # --- command line ----------------------------------------------------------------------------------------------
 
 
@@ -398,13 +342,9 @@ def export_main(argv=None) -> int:
     a = ap.parse_args(argv)
     paths = None
     if a.meshes:
-        from .evaluate import MESH_EXTENSIONS
+        from .shapes import mesh_files
 
-        if not Path(a.meshes).is_dir():
-            raise MissingFile(f"--meshes: no folder {a.meshes}")
-        paths = sorted(p for p in Path(a.meshes).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
-        if not paths:
-            raise MissingFile(f"--meshes: no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {a.meshes}")
+        paths = mesh_files(a.meshes)
     n = export_nocs(a.out, a.frames, a.categories, a.objects_per_frame, a.seed,
                     _four_floats(a.intrinsics, "--intrinsics"), paths, a.category, a.up, a.front, a.size, a.width,
                     a.height)  # fmt: skip

@@ -11,7 +11,7 @@ Bad input gets a clear error (errors.BadInput, a ValueError): wrong shapes, an e
 too few valid depth pixels (NaN, inf or <= 0 depth inside the mask are dropped with a warning), depth that is
 not in metres (median above 10 m inside the mask), a full-frame K given with a crop (the principal point more
 than 4 crop sides from the crop's centre; the training crops reach 2.7), a checkpoint that is not one (see
-train.load_checkpoint).
+checkpoints.load_checkpoint).
 
 A full RGB-D frame goes through `predict_frame` (`predict --rgb --depth --mask --intrinsics`): it crops the
 object as the training crops were made (`crop_box`, `crop_frame`) and converts the sensor conventions (uint8 or
@@ -157,9 +157,9 @@ def sample_points(depth, mask, K, n: int, seed=0):
 
 
 def load_model(model_or_path):
-    """A LEGAU module as is, or a checkpoint path loaded with train.load_checkpoint (clear errors)."""
+    """A LEGAU module as is, or a checkpoint path loaded with checkpoints.load_checkpoint (clear errors)."""
+    from .checkpoints import load_checkpoint
     from .model import LEGAU
-    from .train import load_checkpoint
 
     if isinstance(model_or_path, LEGAU):
         return model_or_path.eval()
@@ -524,7 +524,7 @@ def main(argv=None) -> int:
     import matplotlib
 
     matplotlib.use("Agg")
-    from .train import SHIPPED_CHECKPOINT
+    from .checkpoints import SHIPPED_CHECKPOINT
 
     ap = ArgumentParser(prog="python -m legau_min predict", description=main.__doc__)
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")

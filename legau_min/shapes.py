@@ -644,6 +644,13 @@ def make_object(category: str, seed: int) -> trimesh.Trimesh:
     )
 
 
+def measured_mean_size(category: str, n_instances: int = 16) -> np.ndarray:
+    """Mean metric bounding-box size (3,) in metres of the first `n_instances` training shapes of `category`,
+    each scaled to the middle of the category's diagonal range: what categories.MEAN_SIZES tabulates."""
+    diag = float(np.mean(get_category(category).diag_range))
+    return np.stack([make_object(category, s).extents for s in range(n_instances)]).mean(0) * diag
+
+
 def canonical_front(category: str) -> np.ndarray:
     """The unit vector (3,) the category's front points to in the NOCS frame; zeros(3) for y-cone categories.
 
@@ -728,6 +735,24 @@ def _geometry_face_colors(g: trimesh.Trimesh) -> np.ndarray:
         if stated is not None:
             return np.tile(np.asarray(stated, dtype=np.uint8), (F, 1))
     return np.tile(DEFAULT_COLOR, (F, 1))
+
+
+MESH_EXTENSIONS = {".obj", ".ply", ".stl", ".glb", ".gltf", ".off"}
+"""The mesh files a `--meshes` folder is read for (trimesh's formats)."""
+
+
+def mesh_files(folder, option: str = "--meshes") -> list:
+    """The mesh files (MESH_EXTENSIONS) of `folder`, sorted; errors.MissingFile naming `option` if none."""
+    from pathlib import Path
+
+    from .errors import MissingFile
+
+    if not Path(folder).is_dir():
+        raise MissingFile(f"{option}: no folder {folder}")
+    paths = sorted(p for p in Path(folder).iterdir() if p.suffix.lower() in MESH_EXTENSIONS)
+    if not paths:
+        raise MissingFile(f"{option}: no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {folder}")
+    return paths
 
 
 def load_mesh(path, category: str, up: str = "z", front: str = "y") -> trimesh.Trimesh:

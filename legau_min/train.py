@@ -2,7 +2,7 @@
 
 Reading order (nanoGPT's train.py, with a real command line):
     1. TrainConfig              every knob, with a comment
-    2. checkpoints              save (atomic), load (with clear errors for a stale, foreign or truncated file)
+    2. checkpoints              in checkpoints.py (save atomically, load with clear errors); re-exported here
     3. TrainData                the dataset plus the frozen encoder's cached image features and feature targets
     4. the step                 the NOCS and pose losses on the whole batch, the rendered losses on a subset
     5. train                    AdamW, warm-up + cosine, clipping, progress bar, JSON-lines log, validation,
@@ -46,15 +46,23 @@ import os
 import signal
 import sys
 import time
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from .checkpoints import (  # noqa: F401 (re-exported: train.load_checkpoint and friends keep working)
+    CKPT_FORMAT,
+    CKPT_VERSION,
+    SHIPPED_CHECKPOINT,
+    load_checkpoint,
+    read_checkpoint,
+    save_checkpoint,
+)
 from .data import SAMPLES_DIR, LegauDataset
 from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
-from .files import atomic_write, folder_lock, read_tagged
+from .files import atomic_write, folder_lock
 from .losses import (
     RENDERED_TERMS,
     LossWeights,
@@ -121,124 +129,31 @@ def warmup_steps(tc: TrainConfig) -> int:
     return max(1, min(tc.warmup, tc.steps // 10))
 
 
+def warmup_cosine(step: int, steps: int, lr: float, warmup: int, min_lr_ratio: float) -> float:
+    """Learning rate of step `step` (0-based) of `steps`: a linear warm-up to `lr` over `warmup` steps, then a
+    cosine from `lr` down to `min_lr_ratio * lr` at the last step (the schedule of every trainer here):
+        lr_s = lr (s + 1) / warmup                                       for s < warmup,
+        lr_s = lr (r + (1 - r) (1 + cos(pi p)) / 2),  p = (s - warmup) / (steps - warmup)   after.
+    """
+    if step < warmup:
+        return lr * (step + 1) / warmup
+    progress = min(1.0, (step - warmup) / max(1, steps - warmup))
+    return lr * (min_lr_ratio + (1 - min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+
+
 def lr_at(step: int, tc: TrainConfig) -> float:
-    """Learning rate of step `step` (0-based): linear warm-up, then cosine to the floor.
+    """Learning rate of step `step` (0-based): `warmup_cosine` with the run's TrainConfig.
 
     The warm-up lasts `warmup` steps but never more than a tenth of the run: a 50-step run with the default 100
     warm-up steps would otherwise end before reaching its learning rate (and its field before becoming opaque).
     """
-    warmup = warmup_steps(tc)
-    if step < warmup:
-        return tc.lr * (step + 1) / warmup
-    progress = min(1.0, (step - warmup) / max(1, tc.steps - warmup))
-    return tc.lr * (tc.min_lr_ratio + (1 - tc.min_lr_ratio) * 0.5 * (1 + math.cos(math.pi * progress)))
+    return warmup_cosine(step, tc.steps, tc.lr, warmup_steps(tc), tc.min_lr_ratio)
 
 
 # --------------------------------------------------------------------------------------------------
-# 2. Checkpoints
+# 2. Checkpoints: checkpoints.py (save_checkpoint, read_checkpoint, load_checkpoint, CKPT_VERSION, ...),
+#    imported above, so evaluation and prediction read checkpoints without importing training
 # --------------------------------------------------------------------------------------------------
-
-CKPT_FORMAT = "legau_min.checkpoint"
-CKPT_VERSION = 2  # bump when the file layout or the model changes: older files then fail to load with a clear message
-# 2: Config.opacity_gain, point_rgb, colour_from_points (a version-1 file would load them as defaults that it was not trained with)
-SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"
-
-
-def _config_to_dict(cfg) -> dict:
-    return asdict(cfg)
-
-
-def _config_from_dict(cls, d: dict, what: str, path):
-    """Rebuild a dataclass from its saved dict (lists back to tuples); a clear error for unknown fields."""
-    known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
-    if unknown:
-        raise BadFile(
-            f"{path}: its {what} has fields {unknown} that this code's {cls.__name__} does not know: it was "
-            "written by another version of legau_min; retrain it or use the matching code"
-        )
-
-    def tup(v):
-        return tuple(tup(x) for x in v) if isinstance(v, list) else v
-
-    return cls(**{k: tup(v) for k, v in d.items()})
-
-
-def save_checkpoint(path, model: LEGAU, step: int, tc: TrainConfig | None = None, optimizer=None, **extra) -> None:
-    """Write the model (and optionally the optimiser) atomically: a temp file in the same folder, os.replace.
-
-    The file holds the format tag and version, the model Config (with its mean sizes filled in, so loading
-    needs no shape code), the image encoder's config, the full state dict (the frozen encoder's weights
-    included, so the file is self-contained), the step, the TrainConfig, and `extra` (e.g. elapsed time).
-    """
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    cfg = model.cfg
-    cfg_d = _config_to_dict(cfg)
-    cfg_d["mean_sizes"] = [list(map(float, r)) for r in model.mean_sizes.tolist()]
-    enc_cfg = getattr(model.image_encoder, "cfg", None)
-    blob = {
-        "format": CKPT_FORMAT,
-        "version": CKPT_VERSION,
-        "model_config": cfg_d,
-        "encoder_config": asdict(enc_cfg) if enc_cfg is not None else None,
-        "state_dict": {k: v.detach().cpu().clone() for k, v in model.state_dict().items()},
-        "step": int(step),
-        "train_config": asdict(tc) if tc is not None else None,
-        "optimizer": optimizer.state_dict() if optimizer is not None else None,
-        "torch": str(torch.__version__),
-        **extra,
-    }
-    with atomic_write(path) as f:
-        torch.save(blob, f)
-
-
-def read_checkpoint(path) -> dict:
-    """The raw checkpoint dict, after checking that it is a complete legau_min checkpoint of this version."""
-    path = Path(path)
-    fix = (
-        f"train one with `python -m legau_min train --out runs/NAME` (the shipped one is {SHIPPED_CHECKPOINT}); "
-        "a truncated copy: copy it again"
-    )
-    blob = read_tagged(path, CKPT_FORMAT, CKPT_VERSION, "checkpoint", fix)
-    for key in ("model_config", "state_dict", "step"):
-        if key not in blob:
-            raise BadFile(f"{path} lacks '{key}': an incomplete checkpoint")
-    return blob
-
-
-def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, dict]:
-    """Build the model a checkpoint describes and load its weights -> (model in eval mode, the raw dict).
-
-    expect_config: if given, every field must match the file's config, else a ValueError lists the fields
-    that differ (e.g. resuming a `tiny` run with `--config small`).
-    """
-    from .encoder import ConvEncoder, EncoderConfig, freeze
-
-    blob = read_checkpoint(path)
-    cfg = _config_from_dict(Config, blob["model_config"], "model config", path)
-    if expect_config is not None:
-        mine, theirs = asdict(expect_config), asdict(cfg)
-        diff = [k for k in mine if k != "mean_sizes" and _norm(mine[k]) != _norm(theirs[k])]
-        if diff:
-            detail = ", ".join(f"{k}: file {theirs[k]!r} vs requested {mine[k]!r}" for k in diff)
-            raise BadInput(f"{path} was trained with another model config ({detail}); use a new --out")
-    enc = None
-    if blob.get("encoder_config") is not None:
-        enc = freeze(ConvEncoder(_config_from_dict(EncoderConfig, blob["encoder_config"], "encoder config", path)))
-    model = LEGAU(cfg, image_encoder=enc)
-    try:
-        model.load_state_dict(blob["state_dict"])
-    except RuntimeError as e:
-        raise BadFile(
-            f"{path}: its weights do not fit the model its config describes (written by another version of "
-            f"model.py?); retrain it. Details: {str(e)[:400]}"
-        ) from e
-    return model.eval(), blob
-
-
-def _norm(v):
-    return tuple(_norm(x) for x in v) if isinstance(v, (list, tuple)) else v
 
 
 # --------------------------------------------------------------------------------------------------

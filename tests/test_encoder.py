@@ -1,4 +1,4 @@
-"""The frozen image encoder (encoder.py): grid alignment, sampling, freezing, the file format and its errors,
+"""The frozen image encoder (encoder.py, and encoder_train.py for pretraining and the probe): grid alignment, sampling, freezing, the file format and its errors,
 the PCA, the DINOv2 adapter (with a fake of DINOv2's interface), pretraining and the ridge probe. Oracles:
 flip equivariance, upsample-then-gather, numpy eigendecomposition and least squares, hand-built inputs."""
 
@@ -14,22 +14,23 @@ from legau_min.encoder import (
     DinoV2Encoder,
     EncoderConfig,
     FeaturePCA,
-    PretrainConfig,
     encoder_meta,
     feature_targets,
-    fit_pca_on_masked,
-    linear_probe,
     load_feature_pca,
     load_image_encoder,
+    sample_features,
+    save_image_encoder,
+)
+from legau_min.encoder_train import (
+    PretrainConfig,
+    fit_pca_on_masked,
+    linear_probe,
     load_split,
     masked_pool,
     pretrain,
     probe_inputs,
     ridge_fit,
     ridge_predict,
-    sample_features,
-    save_image_encoder,
-    symmetric_nocs_error,
 )
 
 torch.set_num_threads(1)
@@ -221,19 +222,6 @@ def test_dinov2_adapter_with_a_fake_model(tmp_path):
 
 
 # --- pretraining pieces and the probe ---------------------------------------------------------------
-
-
-def test_symmetric_nocs_error_ignores_rotation_about_y_only_for_symmetric_samples():
-    torch.manual_seed(5)
-    gt = torch.rand(2, 50, 3)
-    a = 0.7
-    c, s = np.cos(a), np.sin(a)
-    Ry = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float32)
-    spun = (gt - 0.5) @ Ry.T + 0.5  # the same object turned about its axis
-    err = symmetric_nocs_error(spun, gt, torch.tensor([True, False]))
-    assert err[0].abs().max() < 1e-5  # symmetric: no error
-    assert err[1].mean() > 0.05  # non-symmetric: a real error
-    torch.testing.assert_close(err[1], (spun[1] - gt[1]).abs().mean(-1))
 
 
 def test_masked_pool_is_a_mask_weighted_mean():

@@ -345,3 +345,18 @@ def test_total_loss_hand_sum_and_errors():
         L.total_loss({"nocs": torch.ones(3)})
     with pytest.raises(ValueError, match="at least one"):
         L.total_loss({})
+
+
+def test_nocs_error_ignores_rotation_about_y_only_for_symmetric_samples():
+    torch.manual_seed(5)
+    gt = torch.rand(2, 50, 3)
+    a = 0.7
+    c, s = np.cos(a), np.sin(a)
+    Ry = torch.tensor([[c, 0, s], [0, 1, 0], [-s, 0, c]], dtype=torch.float32)
+    spun = (gt - 0.5) @ Ry.T + 0.5  # the same object turned about its axis
+    err = L.nocs_error(spun, gt, torch.tensor([True, False]))
+    assert err[0].abs().max() < 1e-5  # symmetric: no error
+    assert err[1].mean() > 0.05  # non-symmetric: a real error
+    torch.testing.assert_close(err[1], (spun[1] - gt[1]).abs().mean(-1))
+    # the NOCS loss is the Smooth-L1 of the same residual: zero for the spun symmetric sample too
+    assert float(L.nocs_loss(spun[:1], gt[:1], ["y-cone"])) < 1e-9

@@ -406,3 +406,19 @@ def test_load_mesh_bad_input(tmp_path):
         load_mesh(good, "mug", up="w")
     with pytest.raises(ValueError, match="must be perpendicular"):
         load_mesh(good, "mug", up="z", front="-z")
+
+
+@pytest.mark.parametrize("name", CATEGORY_NAMES)
+def test_mean_size_table_matches_the_shapes(name):
+    # categories.MEAN_SIZES is a table (building a model builds no meshes); here the 16 training shapes are
+    # built and measured from their raw vertices, independently of trimesh's extents and of measured_mean_size.
+    from legau_min.categories import MEAN_SIZES, mean_size, mean_sizes
+    from legau_min.shapes import measured_mean_size
+
+    lo, hi = get_category(name).diag_range
+    ext = [np.ptp(np.asarray(make_object(name, s).vertices), axis=0) for s in range(16)]
+    expect = np.mean(ext, 0) * (lo + hi) / 2
+    np.testing.assert_allclose(MEAN_SIZES[name], expect, rtol=1e-9)
+    np.testing.assert_allclose(measured_mean_size(name), expect, rtol=1e-12)
+    np.testing.assert_array_equal(mean_size(name), np.array(MEAN_SIZES[name]))
+    assert mean_sizes().shape == (len(CATEGORY_NAMES), 3)

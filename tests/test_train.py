@@ -329,3 +329,16 @@ def test_curves_leave_the_pyplot_backend_alone(tmp_path, data):
     finally:
         matplotlib.use(before, force=True)
     assert (tmp_path / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_one_learning_rate_schedule():
+    # train.lr_at and the encoder's pretraining both go through train.warmup_cosine, written out here
+    from legau_min.train import warmup_cosine
+
+    tc = TrainConfig(steps=200, lr=1e-3, warmup=100, min_lr_ratio=0.05)
+    for s in (0, 5, 19, 20, 100, 199):
+        assert lr_at(s, tc) == warmup_cosine(s, 200, 1e-3, 20, 0.05)  # the warm-up is capped at a tenth
+    for s in range(0, 60, 7):  # the pretraining schedule as it was written in encoder.py
+        warm, p = 3, (s - 3) / 57
+        old = 2e-3 * (s + 1) / warm if s < warm else 2e-3 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
+        assert warmup_cosine(s, 60, 2e-3, warm, 0.05) == pytest.approx(old, rel=1e-15)
