@@ -18,7 +18,7 @@ COMMANDS = {
     "bench-data": ("legau_min.data", "bench_data_main", "renderer views/s and sample generation samples/s"),
     "make-samples": ("legau_min.data", "make_samples_main", "regenerate data_samples/ (the committed data)"),
     "make-text": ("legau_min.text", "make_text_main", "re-embed the category vocabulary (needs the [text] extra)"),
-    "bench-splat": ("legau_min.splat", "bench_main", "Gaussian splatter forward/backward timings and memory"),
+    "bench-splat": ("legau_min.splat_bench", "bench_main", "Gaussian splatter forward/backward timings and memory"),
     "bench-model": ("legau_min.model_bench", "main", "model parameters, step times, memory, per-component profile"),
     "train-encoder": ("legau_min.encoder_train", "train_main", "pretrain the frozen image encoder and its PCA"),
     "probe-encoder": ("legau_min.encoder_train", "probe_main", "linear probe: trained vs random frozen encoder"),

@@ -619,7 +619,7 @@ def main(argv=None) -> int:
         save_figure(fig, out / name)
     print(f"wrote {out / 'prediction.json'}{' and ' + a.json if a.json else ''} and {out / 'predict.png'}")
     if a.ply and p.gaussians is not None:
-        from .splat import save_ply
+        from .ply import save_ply
 
         g = p.gaussians
         cols = g["colors"] if g["features"] is None else np.concatenate([g["colors"], g["features"]], 1)

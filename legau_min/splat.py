@@ -6,16 +6,16 @@ al. 2001, "EWA Splatting" (the projection); gsplat 1.5.3 (its math and constants
 
 What one call does, for each render:
 
-1. Each Gaussian's 3D covariance R S S^T R^T (R from the quaternion, normalised here, S = diag(scales)).
-2. EWA projection: the camera-frame covariance through the perspective Jacobian J at the centre, whose
-   x/z and y/z are clamped to the view frustum widened by 30% (gsplat's `1.3 tan(fov)` clamp, asymmetric
-   when the principal point is off-centre); the 2D mean itself is not clamped. Then + eps2d on the 2D
-   covariance diagonal (a 0.3 px^2 low-pass), optionally the antialiasing compensation
+1. Each Gaussian's 3D covariance Sigma = R S S^T R^T (R from the quaternion, normalised here, S = diag(scales)).
+2. EWA projection: Sigma' = J W Sigma W^T J^T, with W the camera rotation and J the perspective Jacobian at the
+   centre, whose x/z and y/z are clamped to the view frustum widened by 30% (gsplat's `1.3 tan(fov)` clamp,
+   asymmetric when the principal point is off-centre); the 2D mean itself is not clamped. Then + eps2d on the
+   2D covariance diagonal (a 0.3 px^2 low-pass), optionally the antialiasing compensation
    opacity * sqrt(det / det_blurred), and per-axis radii ceil(3.33 sigma).
 3. Culling: a Gaussian is dropped (radii 0) when its depth is not beyond `near_plane` or its 3.33-sigma box
    misses the image.
 4. Which Gaussian covers which pixel, front to back (depth = camera z of the centre), with
-   alpha = min(0.999, o exp(-0.5 d^T Sigma^-1 d)) at the pixel centre (i + 0.5, j + 0.5); pairs with
+   alpha = min(0.999, o exp(-0.5 d^T Sigma'^-1 d)) at the pixel centre (i + 0.5, j + 0.5); pairs with
    alpha < 1/255 are skipped, and a pixel stops before the Gaussian that would bring its transmittance T
    to 1e-4 or below.
 5. Compositing: weight w = alpha T; colour = sum(w c) + T_final * background (colours are
@@ -28,33 +28,20 @@ every channel exactly as given, so callers pass zeros for feature channels. As i
 Feature 3DGS, which stops the feature gradient at opacity and geometry), every channel back-propagates
 into alpha, i.e. into means, scales, quaternions and opacities. LEGAU supervises the feature map to shape
 the field, so we keep gsplat's choice; a caller that wants Feature 3DGS's behaviour renders the features in
-a second call with detached geometry.
+a second call with detached geometry (losses.features_geometry).
 
-Two implementations of steps 4-5, tested against each other (and both against an independent brute-force
-renderer in tests/test_splat.py):
-
+This file, in reading order: the constants, the input checks, steps 1-3 (`covariance_3d`,
+`project_gaussians`), then steps 4-5 twice:
 - `rasterize_tiles`, the readable reference: gsplat's algorithm literally. Gaussians are listed per
   `tile_size` tile their box touches, sorted by (tile, depth), and every tile is evaluated densely as a
   (Gaussians in the tile, pixels in the tile) array with a cumulative product for the transmittance.
-  Its memory grows as (tile, Gaussian) pairs x tile pixels.
-- `rasterize`, the fast path used everywhere else. Most of a splatter's time goes into finding the pairs,
-  so it lists only the pixel centres where alpha >= 1/255 can hold: each Gaussian's ellipse
-  sigma <= log(255 o), row by row, each row a run of consecutive pixels whose ends are solved in closed
-  form (`_ellipse_runs`; about half the pixels of the 3.33-sigma box). The pairs are listed in 4 depth
-  slabs, front first, and a pixel that is already opaque (T <= 1e-4) gets no pairs from later slabs
-  (exact: the stop would cut them; it removes 35-55% of the bench scenes' pairs). One stable sort by pixel of pairs
-  listed in depth order gives every pixel's list front to back; the transmittance is a segmented
-  cumulative sum of log(1 - alpha) in float64; the stop is applied; the kept pairs' weights (`_Weights`)
-  and the compositing of all C + 2 channels (colour, depth, and a channel of ones whose sum is alpha) as
-  one sparse (pixels x Gaussians) CSR product (`_Composite`) have hand-written backward passes.
-  The image does not depend on `tile_size` (a pair outside a Gaussian's ellipse has alpha < 1/255 and is
-  skipped in either scheme), so the fast path accepts it for the common signature and ignores it.
-  Memory grows with the number of listed pairs (120-190 bytes per pair at its peak, bench-splat), i.e. with the
-  Gaussians' total footprint in pixels summed over renders, never with N x pixels.
-
-The discrete choices (which pairs, their order, the alpha skip and the transmittance stop) are made under
-`torch.no_grad()`; the kept pairs' alphas and weights are then recomputed differentiably, so gradients
-reach means, quaternions (through the normalisation), scales, opacities, colours and the background.
+  Slow (a Python loop over tiles); its memory grows as (tile, Gaussian) pairs x tile pixels.
+- `rasterize`, the public entry used everywhere else: the same checks and projection, then the fast path
+  of splat_fast.py (only the pairs inside each Gaussian's alpha >= 1/255 ellipse, listed per row; sparse
+  compositing with hand-written backward passes). The image does not depend on `tile_size` (a pair outside
+  a Gaussian's ellipse has alpha < 1/255 and is skipped in either scheme), so it accepts it and ignores it.
+tests/test_splat.py checks both against an independent brute-force renderer, and each against the other,
+values and gradients. `.ply` files are in ply.py (re-exported here), the benchmark in splat_bench.py.
 
 Defined behaviour for degenerate input (no NaN in outputs or gradients):
 - a zero quaternion is the identity rotation (and gets zero gradient);
@@ -67,14 +54,15 @@ Defined behaviour for degenerate input (no NaN in outputs or gradients):
 from __future__ import annotations
 
 import math
-import warnings
 from typing import NamedTuple
 
 import numpy as np
 import torch
 
-from .files import atomic_write
 from .geometry import check_intrinsics
+from .ply import load_ply, save_ply  # noqa: F401 (re-exported: splat.save_ply / splat.load_ply keep working)
+from .splat_fast import Thresholds, composite, pair_counts
+from .splat_fast import _ellipse_runs as _fast_ellipse_runs
 
 # --- constants (gsplat 1.5.3, GUIDE section 3) ----------------------------------------------------------
 
@@ -85,6 +73,11 @@ SIGMA_EXTENT = 3.33  # box half-side in standard deviations: beyond it alpha < 1
 FOV_CLAMP = 0.3  # the Jacobian's x/z, y/z are clamped to the frustum widened by 0.3 tan(half fov)
 COMPENSATION_MIN_RATIO = 1e-6  # det / det_blurred is clamped here before its square root (finite gradient)
 DEPTH_SLABS = 4  # the fast path lists pairs slab by slab (depth quantiles), skipping pixels already opaque
+
+
+def thresholds() -> Thresholds:
+    """The fast path's constants, read now (so that setting splat.DEPTH_SLABS, as a test does, takes effect)."""
+    return Thresholds(ALPHA_MIN, ALPHA_MAX, T_MIN, DEPTH_SLABS)
 
 
 class RasterOutput(NamedTuple):
@@ -193,31 +186,29 @@ class Projection(NamedTuple):
     radii: torch.Tensor  # (B, N, 2) int32 box half-sides (x, y) in pixels; 0 for culled Gaussians
 
 
-def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """(..., 4) w-first quaternions (any norm; zero means identity) and (..., 3) scales -> (..., 3, 3) R S S^T R^T."""
-    RS = _rot_scale(quats, scales)
-    M = torch.stack([torch.stack(row, -1) for row in RS], -2)
-    return M @ M.transpose(-1, -2)
-
-
-def _rot_scale(quats: torch.Tensor, scales: torch.Tensor) -> list[list[torch.Tensor]]:
-    """The entries of R S as a 3 x 3 nested list of (...) tensors: rotation column k times scale k.
+def _rotation(quats: torch.Tensor) -> torch.Tensor:
+    """(..., 4) w-first quaternions, any norm -> (..., 3, 3) rotation matrices.
 
     The quaternion is normalised here, with the gradient through the normalisation; a zero quaternion
-    (0/0) is taken as the identity and gets zero gradient. Entries are kept as separate tensors because on
-    a CPU elementwise work on contiguous (B, N) arrays is several times faster than batched 3 x 3 matmuls.
+    (0/0) is taken as the identity and gets zero gradient.
     """
     n = quats.norm(dim=-1)
     zero = n < 1e-12
     q = torch.where(zero[..., None], 0, quats / torch.where(zero, torch.ones_like(n), n)[..., None])
     w, x, y, z = q.unbind(-1)
     w = torch.where(zero, torch.ones_like(w), w)
-    sx, sy, sz = scales.unbind(-1)
-    return [
-        [(1 - 2 * (y * y + z * z)) * sx, 2 * (x * y - w * z) * sy, 2 * (x * z + w * y) * sz],
-        [2 * (x * y + w * z) * sx, (1 - 2 * (x * x + z * z)) * sy, 2 * (y * z - w * x) * sz],
-        [2 * (x * z - w * y) * sx, 2 * (y * z + w * x) * sy, (1 - 2 * (x * x + y * y)) * sz],
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
     ]
+    return torch.stack([torch.stack(r, -1) for r in rows], -2)
+
+
+def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
+    """(..., 4) w-first quaternions (any norm; zero means identity) and (..., 3) scales -> (..., 3, 3) R S S^T R^T."""
+    M = _rotation(quats) * scales[..., None, :]  # R S: column k of R times scale k
+    return M @ M.transpose(-1, -2)
 
 
 def project_gaussians(
@@ -236,12 +227,10 @@ def project_gaussians(
     """EWA projection of B x N Gaussians (gsplat's `fully_fused_projection`, pinhole camera).
 
     means (B, N, 3), quats (B, N, 4), scales (B, N, 3), opacities (B, N), viewmat (B, 4, 4), K (B, 3, 3).
+    The 2D covariance is Sigma' = J W Sigma W^T J^T + eps2d I (Zwicker et al. 2001, eq. 31; 3DGS eq. 5).
     """
-    # Every 3 x 3 product is written out entry by entry on (B, N) arrays (see `_rot_scale` for why).
-    Rv = [[viewmat[:, i, j, None] for j in range(3)] for i in range(3)]  # (B, 1) each: broadcast over N
-    tv = [viewmat[:, i, 3, None] for i in range(3)]
-    m = means.unbind(-1)
-    x, y, z = (Rv[i][0] * m[0] + Rv[i][1] * m[1] + Rv[i][2] * m[2] + tv[i] for i in range(3))  # camera frame
+    W, tv = viewmat[:, None, :3, :3], viewmat[:, None, :3, 3]  # (B, 1, 3, 3), (B, 1, 3): shared by the N
+    x, y, z = ((W @ means[..., None])[..., 0] + tv).unbind(-1)  # camera frame, (B, N) each
     fx, fy = K[:, 0, 0, None], K[:, 1, 1, None]  # (B, 1) so they broadcast over N
     cx, cy = K[:, 0, 2, None], K[:, 1, 2, None]
     in_front = z > near_plane
@@ -253,14 +242,12 @@ def project_gaussians(
     tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
     xz = torch.minimum(torch.maximum(x / zs, -(cx / fx + FOV_CLAMP * tan_x)), (width - cx) / fx + FOV_CLAMP * tan_x)
     yz = torch.minimum(torch.maximum(y / zs, -(cy / fy + FOV_CLAMP * tan_y)), (height - cy) / fy + FOV_CLAMP * tan_y)
-    RS = _rot_scale(quats, scales)
-    M = [[Rv[i][0] * RS[0][k] + Rv[i][1] * RS[1][k] + Rv[i][2] * RS[2][k] for k in range(3)] for i in range(3)]
-    j00, j02, j11, j12 = fx / zs, -fx * xz / zs, fy / zs, -fy * yz / zs
-    T0 = [j00 * M[0][k] + j02 * M[2][k] for k in range(3)]  # the rows of T = J Rv R S; cov2d = T T^T
-    T1 = [j11 * M[1][k] + j12 * M[2][k] for k in range(3)]
-    a = T0[0] * T0[0] + T0[1] * T0[1] + T0[2] * T0[2]
-    b = T0[0] * T1[0] + T0[1] * T1[1] + T0[2] * T1[2]
-    c = T1[0] * T1[0] + T1[1] * T1[1] + T1[2] * T1[2]
+    zero = torch.zeros_like(zs)
+    J = torch.stack([torch.stack([fx / zs, zero, -fx * xz / zs], -1),
+                     torch.stack([zero, fy / zs, -fy * yz / zs], -1)], -2)  # fmt: skip
+    JW = J @ W  # (B, N, 2, 3)
+    cov = JW @ covariance_3d(quats, scales) @ JW.transpose(-1, -2)  # (B, N, 2, 2) = J W Sigma W^T J^T
+    a, b, c = cov[..., 0, 0], cov[..., 0, 1], cov[..., 1, 1]
     det_orig = a * c - b * b
     a, c = a + eps2d, c + eps2d  # the low-pass: every Gaussian covers at least ~a pixel
     det = a * c - b * b
@@ -392,303 +379,6 @@ def rasterize_tiles(
     return _unbatch(RasterOutput(color, alpha, depth, depth_accum, proj.radii, proj.means2d), B)
 
 
-# --- the fast path: a flat list of (Gaussian, pixel) pairs ------------------------------------------------
-#
-# Only pairs with alpha >= 1/255 matter, i.e. pixel centres inside the ellipse sigma <= L with
-# L = log(o / (1/255)). Writing the pair's offset d = mean - pixel as (dx, dy), sigma splits into a
-# row term and a column term (the conditional Gaussian; Sigma is the blurred 2D covariance):
-#     sigma = 0.5 dy^2 / Syy + 0.5 (Syy / det) e^2,   e = dx - (Sxy / Syy) dy,
-# so every row of the ellipse is one run of consecutive pixels whose ends we solve for. Listing the runs
-# (not the whole box) visits about pi/4 of the box or less; the alpha test is still applied exactly.
-
-
-class Runs(NamedTuple):
-    """Rows of the drawn Gaussians' alpha >= 1/255 ellipses: R runs of consecutive pixels, over all renders.
-
-    Gaussians are numbered by their position in `order`: culled ones left out, the others front to back per
-    render and grouped into depth slabs (slab-major; within a slab, render by render).
-    The float tables give a pair's alpha = min(0.999, o_row exp(-a_coef e^2)), e = centre - (column + 0.5).
-    """
-
-    order: torch.Tensor  # (G,) int64 flat (B * N) index of the g-th drawn Gaussian
-    inverse: torch.Tensor  # (B * N,) int64 position of each Gaussian in `order` (G if it is not drawn)
-    slab_runs: torch.Tensor  # (DEPTH_SLABS,) int64 first run of each depth slab
-    gauss: torch.Tensor  # (R,) int64 Gaussian (position in `order`) of each run
-    x0: torch.Tensor  # (R,) int64 first column
-    x1: torch.Tensor  # (R,) int64 one past the last column (x1 <= x0: an empty run)
-    pixel0: torch.Tensor  # (R,) int64 flat (B * H * W) pixel index of column 0 of the run's image row
-    centre: torch.Tensor  # (R,) u (pixels) where the row's sigma is smallest
-    a_coef: torch.Tensor  # (R,) 0.5 Syy / det: sigma grows as a_coef e^2 along the row
-    o_row: torch.Tensor  # (R,) opacity times exp(-(the row's smallest sigma))
-
-
-class _Take(torch.autograd.Function):
-    """x.index_select(0, index) for an index without repeats (a permutation of a subset of x's rows).
-
-    Autograd would back-propagate with index_add, which is slow on a CPU for 2D tensors; for an index without
-    repeats the backward is a gather through the inverse permutation (~6x faster at B x N = 131k rows).
-    """
-
-    @staticmethod
-    def forward(ctx, x, index, inverse):
-        ctx.save_for_backward(inverse)
-        return x.index_select(0, index)
-
-    @staticmethod
-    def backward(ctx, grad):
-        (inverse,) = ctx.saved_tensors
-        padded = torch.cat([grad, grad.new_zeros((1,) + grad.shape[1:])], 0)  # rows not taken get 0
-        return padded.index_select(0, inverse), None, None
-
-
-def _ellipse_runs(proj: Projection, width: int, height: int) -> Runs:
-    """The runs of pixel centres with alpha >= 1/255 (a little wider: the exact test comes later).
-
-    Differentiable in `proj` through the float tables; the integer bounds are computed without grad.
-    """
-    B, N = proj.depths.shape
-    with torch.no_grad():
-        # Front to back within each render, culled Gaussians left out, then grouped into DEPTH_SLABS slabs
-        # (the k-th quantile of each render's depth order, all renders together): slab-major order.
-        depth_order = torch.argsort(proj.depths, dim=1)  # (B, N)
-        drawn = (proj.radii.reshape(B, N, 2).gather(1, depth_order[..., None].expand(B, N, 2)) > 0).any(-1)
-        rank = torch.cumsum(drawn, 1) - 1  # position among the render's drawn Gaussians
-        slab = rank * DEPTH_SLABS // drawn.sum(1, keepdim=True).clamp(min=1)
-        flat = (depth_order + N * torch.arange(B)[:, None]).reshape(-1)[drawn.reshape(-1)]
-        slab = slab.reshape(-1)[drawn.reshape(-1)]
-        order = flat.index_select(0, torch.sort(slab, stable=True).indices)
-        slab_starts = torch.cumsum(torch.bincount(slab, minlength=DEPTH_SLABS), 0) - torch.bincount(
-            slab, minlength=DEPTH_SLABS
-        )
-        inverse = torch.full((B * N,), len(order), dtype=torch.long).scatter_(0, order, torch.arange(len(order)))
-    per_gauss = torch.cat([proj.means2d, proj.cov2d, proj.opacities[..., None]], -1).reshape(B * N, 6)
-    mx, my, sxx, sxy, syy, o = _Take.apply(per_gauss, order, inverse).unbind(-1)  # (G,) each, depth order
-    det = sxx * syy - sxy * sxy
-    slope = sxy / syy  # a row's centre moves by -slope per pixel of dy
-    a_coef = 0.5 * syy / det
-    tol = 1e-3  # pixels: widen every run a little so that rounding never loses a pair
-    with torch.no_grad():
-        L = torch.log((o / ALPHA_MIN).clamp(min=1.0))  # sigma <= L  <=>  alpha >= 1/255
-        hy = torch.sqrt(2 * L * syy)  # the ellipse's half-height
-        y0 = torch.ceil(my - hy - 0.5 - tol).clamp(0, height).long()
-        y1 = (torch.floor(my + hy - 0.5 + tol).clamp(-1, height - 1) + 1).long()
-        ny = (y1 - y0).clamp(min=0)
-        gauss = torch.repeat_interleave(torch.arange(len(ny)), ny)
-        first = torch.cumsum(ny, 0) - ny
-        y = (y0 - first).index_select(0, gauss) + torch.arange(len(gauss))
-        pixel0 = (order // N * height).index_select(0, gauss) * width + y * width
-    dy = my.index_select(0, gauss) - (y.to(mx.dtype) + 0.5)
-    centre = mx.index_select(0, gauss) - slope.index_select(0, gauss) * dy
-    row_min = 0.5 * dy * dy / syy.index_select(0, gauss)
-    a_row = a_coef.index_select(0, gauss)
-    o_row = o.index_select(0, gauss) * torch.exp(-row_min)
-    with torch.no_grad():
-        Lr = L.index_select(0, gauss) - row_min
-        hx = torch.sqrt((Lr / a_row).clamp(min=0))  # the run's half-width
-        x0 = torch.ceil(centre - hx - 0.5 - tol).clamp(0, width).long()
-        x1 = (torch.floor(centre + hx - 0.5 + tol).clamp(-1, width - 1) + 1).long()
-        x1 = torch.where(Lr >= 0, x1, x0)  # a row the ellipse does not reach is empty
-    slab_runs = torch.searchsorted(gauss, slab_starts)  # first run of each slab (runs are Gaussian-major)
-    return Runs(order, inverse, slab_runs, gauss, x0, x1, pixel0, centre, a_row, o_row)
-
-
-class Pairs(NamedTuple):
-    """The (Gaussian, pixel) pairs that are composited: M pairs over all renders, sorted by (pixel, depth),
-    plus the CSR structures of the (pixels x Gaussians) weight matrix and of its transpose."""
-
-    run: torch.Tensor  # (M,) run of each pair (all index tensors: int32 when they fit, else int64)
-    col: torch.Tensor  # (M,) image column of each pair
-    gauss: torch.Tensor  # (M,) Gaussian (position in `Runs.order`) of each pair
-    seg_start: torch.Tensor  # (M,) index of the first pair of the same pixel
-    seg_end: torch.Tensor  # (M,) index of the last pair of the same pixel
-    crow: torch.Tensor  # (B * H * W + 1,) CSR row pointers: pixel p's pairs are crow[p]:crow[p+1]
-    t_order: torch.Tensor | None  # (M,) the pairs in Gaussian-major order (pixel ascending): W^T's entries
-    t_crow: torch.Tensor | None  # (G + 1,) CSR row pointers of the transposed (Gaussians x pixels) matrix
-    t_pixel: torch.Tensor | None  # (M,) pixel of each pair, in the transposed order (None: no backward)
-    n_expanded: int  # pairs expanded from the runs (after the depth-slab culling, before the alpha skip)
-
-
-@torch.no_grad()
-def _pixel_pairs(runs: Runs, n_pixels: int, transpose: bool = True) -> Pairs:
-    """List, skip, sort and stop: the pairs that carry weight, in compositing order.
-
-    Pairs are listed slab by slab (depth quantiles, front first). A pixel whose transmittance has already
-    reached 1e-4 in the earlier slabs gets no more pairs (the stop would cut every later pair anyway: this
-    exact occlusion culling skips about half of the pairs of a dense scene before the sort), and a run
-    with no live pixel is not even expanded. Pairs with alpha < 1/255 are dropped. The list is Gaussian
-    major in `Runs.order`, i.e. front to back per render, so one stable sort by pixel leaves each pixel's
-    pairs front to back; each pixel's list is then cut before its transmittance would reach 1e-4. Also
-    builds the CSR structures that `_Composite` needs (the transposed one only if `transpose`, i.e. when a
-    backward pass will need it). Indices are int32 when they fit (faster).
-    """
-    nx_all = (runs.x1 - runs.x0).clamp(min=0)
-    idx = torch.int32 if max(int(nx_all.sum()), n_pixels) < 2**31 - 1 else torch.int64
-    nx_all = nx_all.to(idx)
-    bounds = runs.slab_runs.tolist() + [len(nx_all)]
-    x0, start = runs.x0.to(idx), (runs.pixel0 + runs.x0).to(idx)
-    tables = (runs.centre, runs.a_coef, runs.o_row)
-    log_T = torch.zeros(n_pixels, dtype=torch.float64)  # per pixel: sum of log(1 - alpha) of earlier slabs
-    pieces, n_skipped = [], 0
-    for s in range(len(bounds) - 1):
-        rid = torch.arange(bounds[s], bounds[s + 1], dtype=idx)
-        nx = nx_all[bounds[s] : bounds[s + 1]]
-        alive = None
-        if s > 0:  # drop the runs whose pixels are all finished
-            alive = log_T > math.log(T_MIN)
-            alive_before = torch.cat([alive.new_zeros(1, dtype=idx), torch.cumsum(alive, 0, dtype=idx)])
-            first = start.index_select(0, rid)
-            n_alive = alive_before.index_select(0, first + nx) - alive_before.index_select(0, first)
-            live = torch.nonzero(n_alive > 0)[:, 0]
-            rid, nx = rid.index_select(0, live), nx.index_select(0, live)
-        run, col, pixel, alpha = _expand_runs(rid, nx, x0, start, tables)
-        ok = alpha >= ALPHA_MIN
-        if alive is not None:
-            ok &= alive.index_select(0, pixel)
-        ok = torch.nonzero(ok)[:, 0]
-        n_skipped += len(run) - len(ok)
-        run, col, pixel, alpha = (x.index_select(0, ok) for x in (run, col, pixel, alpha))
-        alpha = alpha.clamp(max=ALPHA_MAX)
-        if s < len(bounds) - 2:
-            log_T.index_add_(0, pixel, torch.log1p(-alpha).double())
-        pieces.append((run, col, pixel, alpha))
-    n_expanded = sum(len(p[0]) for p in pieces) + n_skipped
-    run, col, pixel, alpha = (torch.cat(x) for x in zip(*pieces))
-
-    # One stable sort by pixel keeps each pixel's pairs front to back.
-    key, perm = torch.sort(pixel, stable=True)
-    alpha = alpha.index_select(0, perm)
-
-    # The stop: keep a pair while the transmittance after it stays above T_MIN (a prefix per pixel).
-    counts = torch.bincount(key, minlength=n_pixels)
-    seg_start = (torch.cumsum(counts, 0) - counts).index_select(0, key)
-    log_T = _segment_cumsum(torch.log1p(-alpha).double(), seg_start)
-    keep = torch.nonzero(log_T > math.log(T_MIN))[:, 0]
-    listed = perm.index_select(0, keep)  # position of each kept pair in the listing order
-    pixel = key.index_select(0, keep)
-    run, col = run.index_select(0, listed), col.index_select(0, listed)
-    gauss = runs.gauss.to(idx).index_select(0, run)
-    crow = torch.cat([pixel.new_zeros(1), torch.cumsum(torch.bincount(pixel, minlength=n_pixels), 0).to(idx)])
-    seg_start, seg_end = crow.index_select(0, pixel), crow.index_select(0, pixel + 1) - 1
-
-    # The transposed order (Gaussian-major, pixel ascending) is the listing order, filtered the same way.
-    t_order = t_crow = t_pixel = None
-    if transpose:
-        kept = torch.zeros(len(perm), dtype=torch.bool).index_fill_(0, listed, True)
-        t_position = (torch.cumsum(kept, 0) - 1).index_select(0, listed)  # of each pair, in that order
-        t_order = torch.empty_like(pixel).scatter_(0, t_position, torch.arange(len(pixel), dtype=idx))
-        t_pixel = pixel.index_select(0, t_order)
-        t_counts = torch.bincount(gauss, minlength=len(runs.order))
-        t_crow = torch.cat([pixel.new_zeros(1), torch.cumsum(t_counts, 0).to(idx)])
-    return Pairs(run, col, gauss, seg_start, seg_end, crow, t_order, t_crow, t_pixel, n_expanded)
-
-
-def _expand_runs(rid: torch.Tensor, nx: torch.Tensor, x0: torch.Tensor, start: torch.Tensor, tables: tuple):
-    """Every pixel of the runs `rid` (nx pixels each): (run, col, pixel, unclamped alpha) per pair.
-
-    x0, start (R,): each run's first column and first flat pixel; tables: (centre, a_coef, o_row), (R,) each.
-    The j-th pair of run r is column x0 + j, so the column and the pixel are "a per-run base + the pair's
-    position in the list" (one gather each).
-    """
-    local = torch.repeat_interleave(torch.arange(len(rid), dtype=rid.dtype), nx)  # index into rid of each pair
-    run = rid.index_select(0, local)
-    first = torch.cumsum(nx, 0, dtype=nx.dtype) - nx
-    position = torch.arange(len(run), dtype=rid.dtype)
-    # 1D gathers throughout: on a CPU a (M, 3) row gather is ~1.7x slower than three column gathers.
-    col = (x0.index_select(0, rid) - first).index_select(0, local) + position
-    pixel = (start.index_select(0, rid) - first).index_select(0, local) + position
-    centre, a_coef, o_row = (t.index_select(0, run) for t in tables)
-    e = centre - (col + 0.5)
-    return run, col, pixel, o_row * torch.exp(-a_coef * e * e)
-
-
-def _segment_cumsum(x: torch.Tensor, seg_start: torch.Tensor) -> torch.Tensor:
-    """Inclusive cumulative sum of x (M,) within each segment of a list sorted by segment (float64, so that
-    the global running sum loses nothing)."""
-    cs = torch.cumsum(x, 0)
-    return cs - (cs - x).index_select(0, seg_start)
-
-
-class _Weights(torch.autograd.Function):
-    """The pairs' compositing weights w = alpha T (M,) from the run tables (R,), with a hand-written backward.
-
-    alpha_k = min(0.999, o_row exp(-a_coef e^2)) and T_k = prod over the earlier pairs j of the same pixel
-    of (1 - alpha_j), in log space: exp(segmented cumsum of log(1 - alpha)). Backward (gsplat's, vectorised):
-        dL/dalpha_k = g_k T_k - (sum over later pairs j of the pixel of g_j w_j) / (1 - alpha_k),
-    because every later w_j carries the factor (1 - alpha_k); the suffix sums are one float64 cumsum.
-    Autograd through the same forward gives the same numbers (the tests check), about 3x slower.
-    """
-
-    @staticmethod
-    def forward(ctx, centre, a_coef, o_row, pairs: Pairs):
-        e = centre.index_select(0, pairs.run) - (pairs.col.to(centre.dtype) + 0.5)
-        ae = a_coef.index_select(0, pairs.run)
-        E = torch.exp(-ae * e * e)
-        raw = o_row.index_select(0, pairs.run) * E
-        alpha = raw.clamp(max=ALPHA_MAX)
-        log_1m = torch.log1p(-alpha.double())
-        T = torch.exp(_segment_cumsum(log_1m, pairs.seg_start) - log_1m).to(alpha.dtype)
-        ctx.save_for_backward(e, ae, E, raw, alpha, T)
-        ctx.pairs, ctx.n_runs = pairs, len(centre)
-        return alpha * T
-
-    @staticmethod
-    def backward(ctx, grad_w):
-        e, ae, E, raw, alpha, T = ctx.saved_tensors
-        p = ctx.pairs
-        cs = torch.cumsum((grad_w * alpha * T).double(), 0)
-        later = cs.index_select(0, p.seg_end) - cs  # sum of g_j w_j over the later pairs of the same pixel
-        g_alpha = grad_w * T - (later / (1 - alpha.double())).to(alpha.dtype)
-        g_raw = torch.where(raw < ALPHA_MAX, g_alpha, torch.zeros_like(g_alpha))  # the clamp passes nothing
-        g_raw_raw = g_raw * raw
-        R = ctx.n_runs  # sums per run: three 1D index_adds (a 2D index_add is ~10x slower on a CPU)
-        g_centre = raw.new_zeros(R).index_add_(0, p.run, -2 * ae * e * g_raw_raw)
-        g_a = raw.new_zeros(R).index_add_(0, p.run, -(e * e) * g_raw_raw)
-        g_o = raw.new_zeros(R).index_add_(0, p.run, E * g_raw)
-        return g_centre, g_a, g_o, None
-
-
-def _csr(crow, col, values, size):
-    """A sparse CSR matrix from structures we built ourselves (sorted, in range): no invariant checks, and
-    torch's one-time "sparse CSR is beta" warning silenced."""
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")
-        return torch.sparse_csr_tensor(crow, col, values, size, check_invariants=False)
-
-
-class _Composite(torch.autograd.Function):
-    """out = W @ feats for the sparse (pixels x Gaussians) weight matrix W whose M entries are the pairs' w.
-
-    A sparse CSR product is ~20x faster on a CPU than gather + multiply + index_add over M x F values.
-    Backward: d feats = W^T @ d out (the transposed CSR, built once in `_pixel_pairs`), and
-    d w_k = d out[pixel_k] . feats[gauss_k] (a sampled dense-dense product on W's pattern).
-    """
-
-    @staticmethod
-    def forward(ctx, w, feats, pairs: Pairs, n_pixels: int):
-        ctx.save_for_backward(w, feats)
-        ctx.pairs = pairs
-        W = _csr(pairs.crow, pairs.gauss, w, (n_pixels, feats.shape[0]))
-        return W @ feats
-
-    @staticmethod
-    def backward(ctx, grad_out):
-        w, feats = ctx.saved_tensors
-        p = ctx.pairs
-        n_pixels, G = grad_out.shape[0], feats.shape[0]
-        grad_w = grad_feats = None
-        grad_out = grad_out.contiguous()
-        if ctx.needs_input_grad[0]:
-            pattern = _csr(p.crow, p.gauss, torch.zeros_like(w), (n_pixels, G))
-            grad_w = torch.sparse.sampled_addmm(pattern, grad_out, feats.t(), beta=0.0).values()
-        if ctx.needs_input_grad[1]:
-            if p.t_order is None:
-                raise RuntimeError("rasterize built no transposed pair list; enable grad before calling it")
-            w_t = w.index_select(0, p.t_order)
-            Wt = _csr(p.t_crow, p.t_pixel, w_t, (G, n_pixels))
-            grad_feats = Wt @ grad_out
-        return grad_w, grad_feats, None, None
-
-
 def _batch(means, quats, scales, opacities, colors, viewmat, K, background, B):
     """Give every input a leading batch axis (B = None: unbatched -> a batch of one)."""
     C = colors.shape[-1]
@@ -732,7 +422,7 @@ def rasterize(
     background: (C,) (or (B, C)) added as T_final * background to every channel; None means zeros.
     near_plane: Gaussians whose centre has camera z <= near_plane are dropped. eps2d: px^2 added to the 2D
     covariance diagonal. antialiased: multiply opacity by sqrt(det / det_blurred) (gsplat's "antialiased"
-    mode). tile_size: gsplat's tile side, used by `rasterize_tiles`; this fast path lists pairs per ellipse
+    mode). tile_size: gsplat's tile side, used by `rasterize_tiles`; the fast path lists pairs per ellipse
     row instead and gives the same image for every tile size (see the module docstring).
     Returns `RasterOutput` (color (H, W, C), alpha, depth, depth_accum (H, W), radii, means2d (N, 2)).
     """
@@ -742,106 +432,30 @@ def rasterize(
     means, quats, scales, opacities, colors, viewmat, K, background = _batch(
         means, quats, scales, opacities, colors, viewmat, K, background, B
     )
-    Bn, N = means.shape[:2]
-    n_pixels = Bn * height * width
     proj = project_gaussians(means, quats, scales, opacities, viewmat, K, width, height, near_plane, eps2d, antialiased)
-    runs = _ellipse_runs(proj, width, height)
-    # Every channel, depth and a channel of ones (whose sum is alpha) are composited in one sparse product.
-    feats = torch.cat([colors, proj.depths[..., None], torch.ones_like(proj.depths[..., None])], -1)
-    feats = _Take.apply(feats.reshape(Bn * N, C + 2), runs.order, runs.inverse)
-    backward = torch.is_grad_enabled() and (feats.requires_grad or runs.centre.requires_grad)
-    pairs = _pixel_pairs(Runs(*(x.detach() for x in runs)), n_pixels, transpose=backward)
-    w = _Weights.apply(runs.centre, runs.a_coef, runs.o_row, pairs)
-    out = _Composite.apply(w, feats, pairs, n_pixels).reshape(Bn, height * width, C + 2)
+    out = composite(proj, colors, width, height, thresholds())  # steps 4-5: splat_fast.py
     result = _finish(out, 1 - out[..., C + 1], background, C, width, height)
     return _unbatch(RasterOutput(*result, proj.radii, proj.means2d), B)
 
 
-# --- .ply files (the standard 3D Gaussian Splatting layout) ------------------------------------------------
-
-SH_C0 = 0.28209479177387814  # the degree-0 spherical harmonic, 1 / (2 sqrt(pi)): rgb = 0.5 + SH_C0 * f_dc
-_PLY_FIELDS = ["x", "y", "z", "nx", "ny", "nz", "f_dc_0", "f_dc_1", "f_dc_2", "opacity"]
-_PLY_FIELDS += ["scale_0", "scale_1", "scale_2", "rot_0", "rot_1", "rot_2", "rot_3"]
+# --- a look inside the fast path (notebook 02 and the benchmark count its pairs) ----------------------------
 
 
-def save_ply(path, means, quats, scales, opacities, colors) -> None:
-    """Write Gaussians as a binary little-endian .ply in the layout of 3DGS (Kerbl et al.) and its viewers.
-
-    means (N, 3); quats (N, 4) w-first (rot_0 = w; viewers normalise); scales (N, 3) linear (stored as logs,
-    clamped at 1e-12 so that a zero scale stays finite); opacities (N,) in [0, 1] (stored as logits, clamped
-    to [1e-7, 1 - 1e-7]); colors (N, C >= 3): RGB in [0, 1] stored as the SH DC term f_dc = (rgb - 0.5) /
-    SH_C0, with no higher-order SH (f_rest_*); channels after the third (features) are stored as extra
-    properties feat_0, feat_1, ..., which splat viewers ignore. Normals nx, ny, nz are 0.
-    """
-    arrays = [np.asarray(x.detach().cpu().double() if isinstance(x, torch.Tensor) else x, dtype=np.float64)
-              for x in (means, quats, scales, opacities, colors)]  # fmt: skip
-    means, quats, scales, opacities, colors = arrays
-    N = len(means)
-    expect = {"means": (means, (N, 3)), "quats": (quats, (N, 4)), "scales": (scales, (N, 3)),
-              "opacities": (opacities, (N,))}  # fmt: skip
-    for name, (x, shape) in expect.items():
-        if x.shape != shape:
-            raise ValueError(f"{name} must have shape {shape}, got {x.shape}")
-    if colors.ndim != 2 or colors.shape[0] != N or colors.shape[1] < 3:
-        raise ValueError(f"colors must have shape ({N}, C) with C >= 3 (RGB first), got {colors.shape}")
-    o = np.clip(opacities, 1e-7, 1 - 1e-7)
-    columns = [means, np.zeros((N, 3)), (colors[:, :3] - 0.5) / SH_C0, np.log(o / (1 - o))[:, None]]
-    columns += [np.log(np.maximum(scales, 1e-12)), quats, colors[:, 3:]]
-    data = np.concatenate(columns, 1).astype("<f4")
-    names = _PLY_FIELDS + [f"feat_{i}" for i in range(colors.shape[1] - 3)]
-    header = ["ply", "format binary_little_endian 1.0", f"element vertex {N}"]
-    header += [f"property float {n}" for n in names] + ["end_header"]
-    with atomic_write(path) as f:  # a reader never sees half a file
-        f.write(("\n".join(header) + "\n").encode("ascii"))
-        f.write(data.tobytes())
+def _ellipse_runs(proj: Projection, width: int, height: int):
+    """splat_fast's ellipse runs of a projection, with this module's thresholds."""
+    return _fast_ellipse_runs(proj, width, height, thresholds())
 
 
-def load_ply(path):
-    """Read a 3DGS .ply (ours or a trainer's, float properties): (means, quats, scales, opacities, colors).
-
-    Returns float32 tensors: means (N, 3), quats (N, 4) as stored, scales = exp(scale_*) (N, 3),
-    opacities = sigmoid(opacity) (N,), colors (N, 3 + F) = 0.5 + SH_C0 f_dc, then any feat_* channels.
-    Higher-order SH (f_rest_*) are ignored.
-    """
-    with open(path, "rb") as f:
-        raw = f.read()
-    head_end = raw.find(b"end_header\n")
-    if not raw.startswith(b"ply\n") or head_end < 0:
-        raise ValueError(f"{path} is not a .ply file (no 'ply' magic or no end_header)")
-    header = raw[:head_end].decode("ascii").splitlines()
-    if "format binary_little_endian 1.0" not in header:
-        raise ValueError(f"{path}: only binary_little_endian .ply files are supported")
-    n, names = None, []
-    for line in header:
-        parts = line.split()
-        if parts[:2] == ["element", "vertex"]:
-            n = int(parts[2])
-        elif parts[:1] == ["element"] and n is not None:
-            raise ValueError(f"{path}: only a single 'vertex' element is supported")
-        elif parts[:1] == ["property"]:
-            if parts[1] != "float":
-                raise ValueError(f"{path}: property {parts[-1]} is {parts[1]}; a 3DGS .ply has float properties")
-            names.append(parts[2])
-    missing = [k for k in _PLY_FIELDS if k not in names and k not in ("nx", "ny", "nz")]
-    if n is None or missing:
-        raise ValueError(f"{path} is not a 3DGS .ply: missing {'the vertex element' if n is None else missing}")
-    body = raw[head_end + len(b"end_header\n") :]
-    if len(body) < 4 * n * len(names):
-        raise ValueError(f"{path}: truncated .ply ({len(body)} bytes of vertex data, need {4 * n * len(names)})")
-    rec = np.frombuffer(body[: 4 * n * len(names)], dtype="<f4").reshape(n, len(names))
-    col = {k: rec[:, i] for i, k in enumerate(names)}
-
-    def stack(keys):
-        return torch.from_numpy(np.stack([col[k] for k in keys], 1).astype(np.float32))
-
-    feats = sorted((k for k in names if k.startswith("feat_")), key=lambda k: int(k[5:]))
-    rgb = 0.5 + SH_C0 * stack(["f_dc_0", "f_dc_1", "f_dc_2"])
-    colors = torch.cat([rgb, stack(feats)], 1) if feats else rgb
-    return (stack(["x", "y", "z"]), stack(["rot_0", "rot_1", "rot_2", "rot_3"]),
-            torch.exp(stack(["scale_0", "scale_1", "scale_2"])), torch.sigmoid(stack(["opacity"])[:, 0]), colors)  # fmt: skip
+def _pair_counts(args, res):
+    """(Gaussian, pixel) pair counts of a square scene (`bench_scene`'s tuple, batched (B, N, 3) or not):
+    (in the alpha >= 1/255 ellipses, expanded after the depth-slab culling, composited)."""
+    with torch.no_grad():
+        b = list(args) if args[0].ndim == 3 else [x[None] for x in args]
+        proj = project_gaussians(*b[:4], b[5], b[6], res, res)
+        return pair_counts(proj, res, res, thresholds())
 
 
-# --- benchmark: `python -m legau_min bench-splat` ----------------------------------------------------------
+# --- a test scene (the tests, notebook 02 and splat_bench.py render it) -----------------------------------
 
 
 def bench_scene(n: int, width: int, height: int, channels: int, seed: int = 0, dtype=torch.float32):
@@ -868,143 +482,3 @@ def bench_scene(n: int, width: int, height: int, channels: int, seed: int = 0, d
     f = 0.5 * width / math.tan(math.radians(15))
     K = torch.tensor([[f, 0, width / 2], [0, f, height / 2], [0, 0, 1]], dtype=dtype)
     return tuple(x.to(dtype) for x in (means, quats, scales, opacities, colors)) + (viewmat, K)
-
-
-def _time(fn, repeats: int) -> tuple[float, float]:
-    """(median, min) wall-clock seconds of fn() over `repeats` runs, after one warm-up run."""
-    import time
-
-    fn()
-    times = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return float(np.median(times)), float(min(times))
-
-
-def _bench_case(n, res, channels, batch, repeats):
-    """Forward (no grad) and forward+backward timings of one configuration, plus its pair counts."""
-    scenes = [bench_scene(n, res, res, channels, seed=s) for s in range(batch)]
-    args = [torch.stack(x) for x in zip(*scenes)] if batch > 1 else list(scenes[0])
-    params = [x.clone().requires_grad_() for x in args[:5]]
-
-    def forward():
-        with torch.no_grad():
-            rasterize(*params, args[5], args[6], res, res)
-
-    def forward_backward():
-        out = rasterize(*params, args[5], args[6], res, res)
-        (out.color.sum() + out.depth.sum()).backward()
-
-    fwd = _time(forward, repeats)
-    fwd_bwd = _time(forward_backward, repeats)
-    return fwd, fwd_bwd, _pair_counts(args, res)
-
-
-def _pair_counts(args, res):
-    """(Gaussian, pixel) pair counts of a scene (batched, args[0] (B, N, 3), or not): (in the ellipses,
-    expanded after the depth-slab culling, composited)."""
-    with torch.no_grad():
-        b = list(args) if args[0].ndim == 3 else [x[None] for x in args]
-        proj = project_gaussians(*b[:4], b[5], b[6], res, res)
-        runs = _ellipse_runs(proj, res, res)
-        in_ellipses = int((runs.x1 - runs.x0).clamp(min=0).sum())
-        pairs = _pixel_pairs(runs, b[0].shape[0] * res * res, transpose=False)
-    return in_ellipses, pairs.n_expanded, len(pairs.run)
-
-
-def _rss_kib(field: str) -> int:
-    """A memory field of /proc/self/status (VmRSS: resident now, VmHWM: the resident peak), in KiB."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith(field + ":"):
-                return int(line.split()[1])
-    raise RuntimeError(f"no {field} in /proc/self/status")
-
-
-def _memory_child(n, res, channels, batch):
-    """Run in a subprocess: peak resident-memory growth (bytes) of one forward+backward over the state before.
-
-    The kernel's resident peak (VmHWM) is reset first (writing 5 to /proc/self/clear_refs, Linux >= 4.0), so
-    the peak of torch's import or of building the scene does not hide the render's.
-    """
-    torch.set_num_threads(1)
-    scenes = [bench_scene(n, res, res, channels, seed=s) for s in range(batch)]
-    args = [torch.stack(x) for x in zip(*scenes)] if batch > 1 else list(scenes[0])
-    params = [x.clone().requires_grad_() for x in args[:5]]
-    small = bench_scene(64, 16, 16, channels)  # touch every code path once, so lazy set-up is not counted
-    out = rasterize(*[x.clone().requires_grad_() for x in small[:5]], small[5], small[6], 16, 16)
-    out.color.sum().backward()
-    del out
-    with open("/proc/self/clear_refs", "w") as f:
-        f.write("5")
-    before = _rss_kib("VmRSS")
-    out = rasterize(*params, args[5], args[6], res, res)
-    (out.color.sum() + out.depth.sum()).backward()
-    print((_rss_kib("VmHWM") - before) * 1024)
-
-
-def _peak_memory(n, res, channels, batch) -> float:
-    """Peak resident-memory growth (MiB) of one forward+backward, measured in a fresh subprocess."""
-    import subprocess
-    import sys
-
-    code = f"from legau_min.splat import _memory_child; _memory_child({n}, {res}, {channels}, {batch})"
-    res_ = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    return int(res_.stdout.strip().splitlines()[-1]) / 2**20
-
-
-def bench_main(argv=None) -> int:
-    """`python -m legau_min bench-splat [--quick] [--threads 1 2] [--repeats 5] [--no-memory]`."""
-    import os as _os
-
-    from .errors import ArgumentParser
-
-    p = ArgumentParser(prog="python -m legau_min bench-splat", description=bench_main.__doc__)
-    p.add_argument("--sizes", type=int, nargs="+", default=[1024, 4096, 16384], help="numbers of Gaussians")
-    p.add_argument("--res", type=int, nargs="+", default=[64, 128], help="square image sides in pixels")
-    p.add_argument("--channels", type=int, nargs="+", default=[3, 19], help="C: 3 = RGB, 19 = RGB + 16 features")
-    p.add_argument("--threads", type=int, nargs="+", default=[1, 2], help="torch thread counts to time")
-    p.add_argument("--repeats", type=int, default=5, help="timed runs per measurement (the median is reported)")
-    p.add_argument("--batch", type=int, default=32, help="renders per call in the batched (training) table")
-    p.add_argument("--batch-sizes", type=int, nargs="+", default=[1024, 2048, 4096], help="Gaussians per render")
-    p.add_argument("--batch-res", type=int, default=32, help="image side of the batched renders")
-    p.add_argument("--no-memory", action="store_true", help="skip the peak-memory subprocesses")
-    p.add_argument("--no-batched", action="store_true", help="skip the batched table")
-    p.add_argument("--quick", action="store_true", help="a small smoke run (1k and 4k at 64 px, 3 repeats)")
-    a = p.parse_args(argv)
-    if a.quick:
-        a.sizes, a.res, a.repeats, a.batch, a.batch_sizes = [1024, 4096], [64], 3, 4, [1024]
-    load = _os.getloadavg()[0] if hasattr(_os, "getloadavg") else float("nan")
-    print(f"bench-splat: torch {torch.__version__}, {_os.cpu_count()} CPUs, load average {load:.2f} at start")
-    print(f"scene: legau_min.splat.bench_scene (see its docstring); medians of {a.repeats} runs (min in brackets)")
-    print("fwd = rasterize under no_grad; fwd+bwd = rasterize + backward of color.sum() + depth.sum()")
-    print("pairs: (Gaussian, pixel) pairs expanded (after the depth-slab culling) / composited (after the")
-    print("alpha skip and the transmittance stop); mem: peak resident-memory growth of one fwd+bwd (1 thread)\n")
-    header = f"{'N':>6} {'px':>4} {'C':>3} {'thr':>3} {'fwd ms':>15} {'fwd+bwd ms':>15} {'pairs':>17} {'mem MiB':>8}"
-    print(header)
-    print("-" * len(header))
-    for res in a.res:
-        for n in a.sizes:
-            for channels in a.channels:
-                mem = float("nan") if a.no_memory else _peak_memory(n, res, channels, 1)
-                for threads in a.threads:
-                    torch.set_num_threads(threads)
-                    (fm, fmin), (bm, bmin), (_, listed, kept) = _bench_case(n, res, channels, 1, a.repeats)
-                    print(f"{n:>6} {res:>4} {channels:>3} {threads:>3} {fm * 1e3:>7.1f} [{fmin * 1e3:>5.1f}]"
-                          f" {bm * 1e3:>7.1f} [{bmin * 1e3:>5.1f}] {listed:>8}/{kept:<8} {mem:>8.1f}", flush=True)  # fmt: skip
-    if not a.no_batched:
-        print(f"\nbatched (training): B = {a.batch} renders per call, {a.batch_res} x {a.batch_res}, C = 19")
-        print(header)
-        print("-" * len(header))
-        for n in a.batch_sizes:
-            mem = float("nan") if a.no_memory else _peak_memory(n, a.batch_res, 19, a.batch)
-            for threads in a.threads:
-                torch.set_num_threads(threads)
-                (fm, fmin), (bm, bmin), (_, listed, kept) = _bench_case(n, a.batch_res, 19, a.batch, a.repeats)
-                print(f"{n:>6} {a.batch_res:>4} {19:>3} {threads:>3} {fm * 1e3:>7.1f} [{fmin * 1e3:>5.1f}]"
-                      f" {bm * 1e3:>7.1f} [{bmin * 1e3:>5.1f}] {listed:>8}/{kept:<8} {mem:>8.1f}", flush=True)  # fmt: skip
-    load = _os.getloadavg()[0] if hasattr(_os, "getloadavg") else float("nan")
-    print(f"\nload average {load:.2f} at the end (the machine is shared: compare min and median)")
-    return 0

@@ -114,8 +114,8 @@ def test_bad_checkpoints(tmp_path, model, sample):
 def test_cli_writes_json_figure_and_ply(tmp_path, model):
     import json
 
+    from legau_min.ply import load_ply
     from legau_min.predict import main
-    from legau_min.splat import load_ply
 
     ck = tmp_path / "m.pt"
     save_checkpoint(ck, model, step=0)

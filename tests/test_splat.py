@@ -1,4 +1,4 @@
-"""Tests for legau_min.splat against independent computations.
+"""Tests for legau_min.splat (and its fast path, splat_fast.py, and ply.py) against independent computations.
 
 The oracle is `brute_force` below: written from the paper/gsplat formulas without the package's helpers,
 per pixel over *all* Gaussians in depth order, no tiles, no boxes, no radius cut, the same alpha skip and
@@ -13,8 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from legau_min import splat
-from legau_min.splat import load_ply, rasterize, rasterize_tiles, save_ply
+from legau_min import splat, splat_fast
+from legau_min.ply import load_ply, save_ply
+from legau_min.splat import rasterize, rasterize_tiles
 
 torch.set_num_threads(1)
 F64 = torch.float64
@@ -265,27 +266,31 @@ def test_custom_backwards_gradcheck():
     means, quats, scales, opac, colors, viewmat, K = random_scene(8, N=40, C=2, W=15, H=12)
     b = [x[None] for x in (means, quats, scales, opac)]
     proj = splat.project_gaussians(*b, viewmat[None], K[None], 15, 12)
-    runs = splat._ellipse_runs(proj, 15, 12)
-    runs = splat.Runs(*(x.detach() for x in runs))
-    pairs = splat._pixel_pairs(runs, 15 * 12)
+    th = splat.thresholds()
+    runs = splat_fast._ellipse_runs(proj, 15, 12, th)
+    runs = splat_fast.Runs(*(x.detach() for x in runs))
+    pairs = splat_fast._pixel_pairs(runs, 15 * 12, th)
     assert len(pairs.run) > 100
     tables = tuple(x.clone().requires_grad_() for x in (runs.centre, runs.a_coef, runs.o_row))
     # keep alpha away from the 0.999 clamp kink: scale o_row down
-    assert torch.autograd.gradcheck(lambda c, a, o: splat._Weights.apply(c, a, o * 0.5, pairs), tables)
+    assert torch.autograd.gradcheck(
+        lambda c, a, o: splat_fast._Weights.apply(c, a, o * 0.5, pairs, th.alpha_max), tables
+    )
     w = torch.rand(len(pairs.run), dtype=F64, requires_grad=True)
     feats = torch.rand(len(runs.order), 3, dtype=F64, requires_grad=True)
-    assert torch.autograd.gradcheck(lambda w, f: splat._Composite.apply(w, f, pairs, 15 * 12), (w, feats))
+    assert torch.autograd.gradcheck(lambda w, f: splat_fast._Composite.apply(w, f, pairs, 15 * 12), (w, feats))
 
 
 def test_weights_backward_equals_autograd_of_running_product():
     # Independent: per pixel, w_k = alpha_k prod_{j<k} (1 - alpha_j) with torch.cumprod, autograd backward.
     means, quats, scales, opac, colors, viewmat, K = random_scene(9, N=60, C=1, W=16, H=14)
     proj = splat.project_gaussians(*(x[None] for x in (means, quats, scales, opac)), viewmat[None], K[None], 16, 14)
-    runs = splat.Runs(*(x.detach() for x in splat._ellipse_runs(proj, 16, 14)))
-    pairs = splat._pixel_pairs(runs, 16 * 14)
+    th = splat.thresholds()
+    runs = splat_fast.Runs(*(x.detach() for x in splat_fast._ellipse_runs(proj, 16, 14, th)))
+    pairs = splat_fast._pixel_pairs(runs, 16 * 14, th)
     tables = [x.clone().requires_grad_() for x in (runs.centre, runs.a_coef, runs.o_row)]
     g = torch.rand(len(pairs.run), dtype=F64)
-    (grads_fast,) = [torch.autograd.grad((splat._Weights.apply(*tables, pairs) * g).sum(), tables)]
+    (grads_fast,) = [torch.autograd.grad((splat_fast._Weights.apply(*tables, pairs, th.alpha_max) * g).sum(), tables)]
     run, col = pairs.run.long(), pairs.col.long()
     alpha = tables[2][run] * torch.exp(-tables[1][run] * (tables[0][run] - col - 0.5) ** 2)
     alpha = alpha.clamp(max=0.999)
