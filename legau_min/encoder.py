@@ -42,7 +42,7 @@ TRAIN_RECIPE = (
     "python -m legau_min train-encoder --data /tmp/enc_data --out data_samples/image_encoder.pt "
     "--steps 1200 --seed 0 --threads 1 --probe"
 )
-"""How the shipped data_samples/image_encoder.pt was made (about 9 minutes on one loaded CPU thread)."""
+"""How the shipped data_samples/image_encoder.pt was made."""
 REBUILD = f"rebuild it with: {DATA_RECIPE} && {TRAIN_RECIPE}"
 
 

@@ -214,8 +214,8 @@ def canonical_medoid_surfaces(n_seeds: int = MEDOID_SEEDS) -> dict[int, np.ndarr
 
     The surfaces are exactly those make_data stores for these instances (data.instance_surface, seeded by
     (category, seed) alone), so on a dataset with >= 16 training instances per category this is the medoid of
-    its training split. Costs about 3 s on one core (96 make_object calls, then 6 x 120 Chamfer distances on
-    512 points), once per process: the result is cached in memory.
+    its training split. It costs 96 make_object calls and 6 x 120 Chamfer distances on 512 points, so it is
+    computed once per process and cached in memory.
     """
     return dict(_canonical_medoids(int(n_seeds)))
 
@@ -294,8 +294,7 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
 
     medoids: {category id: (2048, 3)} shape reference (e.g. canonical_medoid_surfaces()); without it no Chamfer
     is reported. field_metrics: render the field from the supervision views for FIELD_KEYS (models with a
-    field; the shipped model's 1,728 Gaussians x 8 views x 120 samples add about 1 s to the 2 s of the rest on
-    one core; False skips it).
+    field: one render per supervision view and sample; False skips it).
     Returns {"overall", "per_category", "per_sample"} (per_sample: numpy arrays, one entry per sample).
     """
     keys = ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "chamfer_l1", "chamfer_l1_medoid",

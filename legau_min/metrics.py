@@ -421,7 +421,7 @@ def chamfer_l1(a, b, chunk: int = 512) -> np.ndarray:
         raise ValueError(f"chamfer_l1 needs non-empty point sets, got {a.shape[1]} and {b.shape[1]} points")
 
     def one_way(p, q):  # (B,): mean over p of the distance to the nearest q
-        # |x - y|^2 = |x|^2 + |y|^2 - 2 x.y as a matrix product (10x faster than broadcasting differences);
+        # |x - y|^2 = |x|^2 + |y|^2 - 2 x.y as a matrix product (far faster than broadcasting differences);
         # in float64 the cancellation costs ~1e-16 relative to |x|^2, far below any shape error we report
         q2 = (q * q).sum(-1)[:, None, :]
         near = []

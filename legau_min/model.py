@@ -292,7 +292,7 @@ class LocalEmbedding(nn.Module):
     Grouping and propagation are both written as (mostly zero) matrices applied by one batched product:
     on a CPU that is several times faster than gathering neighbours, and it reads as what it is, a fixed
     linear map per sample. Mean rather than max pooling for the same reason (max over cells needs a
-    scatter-max, ~4x slower here); Voronoi cells use every point exactly once.
+    scatter-max, slower here); Voronoi cells use every point exactly once.
     """
 
     def __init__(self, cfg: Config, img_dim: int):

@@ -465,8 +465,8 @@ def bench_scene(n: int, width: int, height: int, channels: int, seed: int = 0, d
     n Gaussians with centres uniform in the cube of diagonal 1 (the NOCS frame), per-axis scales uniform in
     [1/3, 1] x cell with cell = side / n^(1/3) (so the object's coverage stays similar as n grows), random
     rotations, opacities uniform in [0.05, 0.95], random colours; a camera 1.9 units away with a 30 degree
-    field of view, so the object covers about the middle 55% of the image. It is a dense scene: about 80
-    listed and 33 composited (Gaussian, pixel) pairs per pixel at n = 4096, 64 x 64.
+    field of view, so the object covers about the middle 55% of the image: a dense scene, with many
+    (Gaussian, pixel) pairs per pixel (bench-splat prints how many).
     """
     from .geometry import look_at
 

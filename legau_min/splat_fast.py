@@ -75,7 +75,7 @@ class _Take(torch.autograd.Function):
     """x.index_select(0, index) for an index without repeats (a permutation of a subset of x's rows).
 
     Autograd would back-propagate with index_add, which is slow on a CPU for 2D tensors; for an index without
-    repeats the backward is a gather through the inverse permutation (~6x faster at B x N = 131k rows).
+    repeats the backward is a gather through the inverse permutation, much cheaper.
     """
 
     @staticmethod
@@ -242,7 +242,7 @@ def _expand_runs(rid: torch.Tensor, nx: torch.Tensor, x0: torch.Tensor, start: t
     run = rid.index_select(0, local)
     first = torch.cumsum(nx, 0, dtype=nx.dtype) - nx
     position = torch.arange(len(run), dtype=rid.dtype)
-    # 1D gathers throughout: on a CPU a (M, 3) row gather is ~1.7x slower than three column gathers.
+    # 1D gathers throughout: on a CPU a (M, 3) row gather is slower than three column gathers.
     col = (x0.index_select(0, rid) - first).index_select(0, local) + position
     pixel = (start.index_select(0, rid) - first).index_select(0, local) + position
     centre, a_coef, o_row = (t.index_select(0, run) for t in tables)
@@ -264,7 +264,7 @@ class _Weights(torch.autograd.Function):
     of (1 - alpha_j), in log space: exp(segmented cumsum of log(1 - alpha)). Backward (gsplat's, vectorised):
         dL/dalpha_k = g_k T_k - (sum over later pairs j of the pixel of g_j w_j) / (1 - alpha_k),
     because every later w_j carries the factor (1 - alpha_k); the suffix sums are one float64 cumsum.
-    Autograd through the same forward gives the same numbers (the tests check), about 3x slower.
+    Autograd through the same forward gives the same numbers (the tests check), only slower.
     """
 
     @staticmethod
@@ -289,7 +289,7 @@ class _Weights(torch.autograd.Function):
         g_alpha = grad_w * T - (later / (1 - alpha.double())).to(alpha.dtype)
         g_raw = torch.where(raw < ctx.alpha_max, g_alpha, torch.zeros_like(g_alpha))  # the clamp passes nothing
         g_raw_raw = g_raw * raw
-        R = ctx.n_runs  # sums per run: three 1D index_adds (a 2D index_add is ~10x slower on a CPU)
+        R = ctx.n_runs  # sums per run: three 1D index_adds (a 2D index_add is much slower on a CPU)
         g_centre = raw.new_zeros(R).index_add_(0, p.run, -2 * ae * e * g_raw_raw)
         g_a = raw.new_zeros(R).index_add_(0, p.run, -(e * e) * g_raw_raw)
         g_o = raw.new_zeros(R).index_add_(0, p.run, E * g_raw)
@@ -307,7 +307,7 @@ def _csr(crow, col, values, size):
 class _Composite(torch.autograd.Function):
     """out = W @ feats for the sparse (pixels x Gaussians) weight matrix W whose M entries are the pairs' w.
 
-    A sparse CSR product is ~20x faster on a CPU than gather + multiply + index_add over M x F values.
+    A sparse CSR product is much faster on a CPU than gather + multiply + index_add over M x F values.
     Backward: d feats = W^T @ d out (the transposed CSR, built once in `_pixel_pairs`), and
     d w_k = d out[pixel_k] . feats[gauss_k] (a sampled dense-dense product on W's pattern).
     """
