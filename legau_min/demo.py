@@ -3,9 +3,9 @@
 With the shipped checkpoint (data_samples/legau_small.pt) the demo loads it and a shipped held-out sample (an
 instance the network never saw), predicts, prints the pose, the size and their errors against the ground
 truth (for the regressed pose and for the NOCS + Umeyama baseline), and writes a figure to --out: the input
-crop, the predicted and true NOCS at the points, both boxes and axes on the image, and the predicted Gaussians
-rendered in colour from two of the instance's supervision views, each beside the true render of that view, with
-the view's silhouette IoU and masked PSNR (and the flat-colour oracle's PSNR, the floor to beat) in the titles
+crop, both boxes and axes on the image, the predicted NOCS map of the crop (the NOCS head over every mask
+pixel, predict.dense_nocs) beside the true one, and the predicted Gaussians rendered in colour from two of the
+instance's supervision views, each beside the true render of that view, with the view's silhouette IoU and masked PSNR (and the flat-colour oracle's PSNR, the floor to beat) in the titles
 (evaluate.py defines the three; `eval` reports their means over all views and samples).
 
 Without a checkpoint (a fresh clone before `train`, or --checkpoint pointing nowhere) it says so and falls
@@ -103,16 +103,13 @@ def _title_field_panels(fig, scores) -> None:
 
 def model_demo(a) -> int:
     """Predict on one shipped held-out sample with the checkpoint, print the errors, write the figure."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     import torch
 
     from .categories import CATEGORY_NAMES, sample_symmetry
     from .checkpoints import load_checkpoint
     from .data import DEPTH_UNIT, NOCS_UNIT, SAMPLES_DIR, LegauDataset
     from .metrics import iou_3d, rotation_error_deg, translation_error_cm
-    from .predict import predict, prediction_figure, save_figure
+    from .predict import dense_nocs, predict, prediction_figure, save_figure
 
     torch.set_num_threads(1)
     model, blob = load_checkpoint(a.checkpoint)
@@ -123,8 +120,10 @@ def model_demo(a) -> int:
     name = CATEGORY_NAMES[int(ds.instances["category_id"][inst])]
     sym = sample_symmetry(name, bool(rec["handle_visible"]))
     R, t, size = (rec[k].astype(np.float64) for k in ("R", "t", "size"))
-    print(f"checkpoint {a.checkpoint} (step {blob['step']}); sample {index} of {ds.root}: a held-out {name} "
-          f"(scored as {sym}; handle visible: {bool(rec['handle_visible'])})")  # fmt: skip
+    scored = "up to a turn about its axis" if sym == "y-cone" else "in full (it has a front)"
+    handle = "" if name != "mug" else f", its handle {'in view' if rec['handle_visible'] else 'hidden'}"
+    print(f"checkpoint {a.checkpoint} (step {blob['step']}); sample {index} of {ds.root}: a held-out {name}"
+          f"{handle}; its rotation is scored {scored}")  # fmt: skip
     np.set_printoptions(precision=3, suppress=True)
     print(f"  true       t (m) {t}  size (m) {size}")
     preds = {}
@@ -139,13 +138,15 @@ def model_demo(a) -> int:
         print(f"  pose from {pose_from:<4} t (m) {p.t}  size (m) {p.size}   rotation error {deg:.1f} deg, "
               f"translation error {cm:.2f} cm, 3D IoU {iou:.3f}")  # fmt: skip
     p = preds["head"]
-    cols, rows = np.floor(p.uv).astype(int).T
-    true_nocs = rec["nocs"][rows, cols].astype(np.float64) * NOCS_UNIT
+    depth, crop_mask = rec["depth"] * DEPTH_UNIT, rec["mask"]
+    nocs_map = dense_nocs(model, rec["rgb"], depth, crop_mask, rec["K"], name)  # every mask pixel, not 1,024 dots
+    true_nocs = np.where(crop_mask[..., None], rec["nocs"].astype(np.float64) * NOCS_UNIT, np.nan)
     sup, vs = ds.instances, list(DEMO_VIEWS)
     views = (torch.as_tensor(sup["sup_viewmat"][inst][vs]), torch.as_tensor(sup["sup_K"][inst][vs]),
              sup["sup_rgb"][inst][vs], sup["sup_rgb"].shape[2])  # fmt: skip
     fig = prediction_figure(p, rec["rgb"], rec["K"], truth={"R": R, "t": t, "size": size, "nocs": true_nocs},
-                            views=views, title=f"legau_min: a held-out {name}, regressed pose")  # fmt: skip
+                            views=views, title=f"legau_min: a held-out {name}, regressed pose",
+                            nocs_map=nocs_map)  # fmt: skip
     if p.gaussians is not None:
         true_rgb = torch.as_tensor(sup["sup_rgb"][inst][vs]).permute(0, 3, 1, 2).float() / 255
         true_mask = torch.as_tensor(sup["sup_mask"][inst][vs])[:, None]
@@ -164,11 +165,8 @@ def model_demo(a) -> int:
 def pipeline_demo(a) -> int:
     """The fallback without a checkpoint: the data pipeline on one held-out sample (see the module docstring)."""
 
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
     import torch
+    from matplotlib.figure import Figure
 
     from . import viz
     from .categories import CATEGORY_NAMES
@@ -197,7 +195,7 @@ def pipeline_demo(a) -> int:
 
     rec = ds.record(a.index)
     nocs_map = rec["nocs"] * NOCS_UNIT  # the stored per-pixel NOCS of the visible mask
-    fig = plt.figure(figsize=(12, 4.4))
+    fig = Figure(figsize=(12, 4.4))
     panels = [
         ("input crop", viz.to_image(b.rgb[0])),
         ("depth (m)", viz.to_image(b.depth[0])),

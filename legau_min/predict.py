@@ -137,23 +137,36 @@ def sample_points(depth, mask, K, n: int, seed=0):
     Invalid depth (NaN, inf, <= 0) inside the mask is dropped with a warning; fewer than MIN_POINTS valid
     pixels is an error. Pixels are drawn without replacement when enough are valid, else with replacement.
     """
+    valid, n_dropped = _valid_pixels(depth, mask, stacklevel=4)
+    rng = np.random.default_rng(seed)
+    pix = rng.choice(valid, n, replace=len(valid) < n)
+    pts, uv = backproject_pixels(depth, K, pix)
+    return pts, uv, len(valid), n_dropped
+
+
+def _valid_pixels(depth, mask, stacklevel: int = 3) -> tuple[np.ndarray, int]:
+    """Flat indices of the mask pixels with a valid depth, and how many mask pixels were dropped (warned)."""
     valid = mask & np.isfinite(depth) & (depth > 0)
     n_dropped = int(mask.sum() - valid.sum())
     if n_dropped:
         warnings.warn(f"dropped {n_dropped} of {int(mask.sum())} mask pixels with NaN, inf or non-positive depth",
-                      stacklevel=3)  # fmt: skip
+                      stacklevel=stacklevel)  # fmt: skip
     pix = np.flatnonzero(valid)
     if len(pix) < MIN_POINTS:
         raise BadInput(f"only {len(pix)} mask pixels have a valid depth; at least {MIN_POINTS} are needed "
                          "(is depth in metres, with 0 or NaN only where there is no measurement?)")  # fmt: skip
-    rng = np.random.default_rng(seed)
-    pix = rng.choice(pix, n, replace=len(pix) < n)
+    return pix, n_dropped
+
+
+def backproject_pixels(depth, K, pix) -> tuple[np.ndarray, np.ndarray]:
+    """Flat pixel indices (n,) of a depth map (H, W) -> camera points (n, 3) and pixel centres uv (n, 2):
+    x = (u - cx) / fx z, y = (v - cy) / fy z at u = column + 0.5, v = row + 0.5 (GUIDE section 2)."""
     W = depth.shape[1]
     rows, cols = pix // W, pix % W
     uv = np.stack([cols + 0.5, rows + 0.5], 1)
     z = depth[rows, cols]
     pts = np.stack([(uv[:, 0] - K[0, 2]) / K[0, 0] * z, (uv[:, 1] - K[1, 2]) / K[1, 1] * z, z], 1)
-    return pts, uv, int(valid.sum()), n_dropped
+    return pts, uv
 
 
 def load_model(model_or_path):
@@ -179,17 +192,13 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     check_principal_point: see check_inputs (predict_frame turns it off for the crops it makes).
     """
     from .geometry import pose_from_nocs
-    from .text import category_text_embeddings
 
     if pose_from not in ("head", "nocs"):
         raise BadInput(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
     model = load_model(model)
     rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
     pts, uv, n_valid, n_dropped = sample_points(depth, mask, K, model.cfg.n_points, seed)
-    f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
-    batch = SimpleNamespace(rgb=f32(rgb).permute(0, 3, 1, 2).contiguous(), points=f32(pts), uv=f32(uv),
-                            category_id=torch.tensor([cid]), text_emb=f32(category_text_embeddings()[cid]))  # fmt: skip
-    out = model(batch)
+    out = model(_crop_batch(rgb, pts[None], uv[None], cid))
     nocs = out.nocs[0].double().numpy()
     if pose_from == "head":
         R, t, size = (x[0].double().numpy() for x in (out.rotation, out.translation, out.size))
@@ -202,6 +211,47 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
              for k in ("means", "quats", "scales", "opacities", "colors", "features")}  # fmt: skip
     return Prediction(category, np.asarray(R), np.asarray(t), np.asarray(size), pose_from, nocs, pts, uv,
                       n_valid, n_dropped, g)  # fmt: skip
+
+
+def _crop_batch(rgb, pts, uv, cid: int) -> SimpleNamespace:
+    """What LEGAU.forward reads, for P point sets of one crop: rgb (H, W, 3) float [0, 1], pts (P, N, 3), uv (P, N, 2)."""
+    from .text import category_text_embeddings
+
+    P = len(pts)
+    f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)  # noqa: E731
+    rgb_t = f32(rgb).permute(2, 0, 1)[None].expand(P, -1, -1, -1).contiguous()
+    return SimpleNamespace(rgb=rgb_t, points=f32(pts), uv=f32(uv), category_id=torch.full((P,), cid),
+                           text_emb=f32(category_text_embeddings()[cid])[None].expand(P, -1, -1))  # fmt: skip
+
+
+@torch.no_grad()
+def dense_nocs(model, rgb, depth, mask, K, category: str, *, seed: int = 0,
+               check_principal_point: bool = True) -> np.ndarray:  # fmt: skip
+    """The predicted NOCS of every mask pixel with a valid depth: (H, W, 3), NaN elsewhere.
+
+    The model reads N = cfg.n_points points at a time, as in training, so the valid pixels are shuffled
+    (`seed`) and cut into ceil(V / N) groups; the last is topped up with other valid pixels, and all groups
+    go through the model as one batch. Every pixel's NOCS comes from the pass that holds it. A point's NOCS
+    depends a little on the other points of its group (they make the local tokens), so neighbouring pixels of
+    different groups can differ slightly: the map is a picture of the NOCS head, not a new estimate of it.
+    Arguments as `predict`.
+    """
+    model = load_model(model)
+    rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
+    valid, _ = _valid_pixels(depth, mask)
+    n = model.cfg.n_points
+    rng = np.random.default_rng(seed)
+    order = rng.permutation(valid)
+    groups = -(-len(order) // n)
+    pad = rng.choice(valid, groups * n - len(order), replace=groups * n - len(order) > len(valid))
+    pix = np.concatenate([order, pad]).reshape(groups, n)
+    pts, uv = backproject_pixels(depth, K, pix.reshape(-1))
+    out = model(_crop_batch(rgb, pts.reshape(groups, n, 3), uv.reshape(groups, n, 2), cid))
+    nocs = out.nocs.reshape(-1, 3).double().numpy()[: len(order)]
+    H, W = mask.shape
+    nocs_map = np.full((H * W, 3), np.nan)
+    nocs_map[order] = nocs
+    return nocs_map.reshape(H, W, 3)
 
 
 # --- full RGB-D frames ------------------------------------------------------------------------------------
@@ -352,26 +402,41 @@ def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: flo
     return pred
 
 
-def frame_figure(pred: Prediction, rgb, K, title: str = ""):
+def frame_figure(pred: Prediction, rgb, K, title: str = "", nocs_map=None):
     """The full frame with the crop square and the predicted box and axes (K: the frame's, this project's
-    convention). Returns the matplotlib Figure."""
-    import matplotlib.pyplot as plt
+    convention), and beside it the crop's NOCS map if given (`dense_nocs` of the crop). Returns a bare
+    matplotlib Figure (no pyplot: nothing switches the caller's backend)."""
+    from matplotlib.figure import Figure
+    from matplotlib.patches import Rectangle
 
     from . import viz
 
     rgb = np.asarray(rgb)
     rgb = rgb / 65535 if rgb.dtype == np.uint16 else rgb
     H, W = rgb.shape[:2]
-    fig, ax = plt.subplots(figsize=(6.4 * min(1.0, W / max(H, W)), 6.4 * min(1.0, H / max(H, W))))
+    w, h = 6.4 * min(1.0, W / max(H, W)), 6.4 * min(1.0, H / max(H, W))
+    fig = Figure(figsize=(w + (h if nocs_map is not None else 0), h))
+    axes = fig.subplots(1, 2 if nocs_map is not None else 1, squeeze=False)[0]
+    ax = axes[0]
     ax.imshow(rgb, interpolation="nearest")
     if pred.crop is not None:
         x0, y0, side = pred.crop["x0"], pred.crop["y0"], pred.crop["side"]
-        ax.add_patch(plt.Rectangle((x0, y0), side, side, fill=False, ec="cyan", lw=1, ls="--"))
+        ax.add_patch(Rectangle((x0, y0), side, side, fill=False, ec="cyan", lw=1, ls="--"))
     viz.draw_pose(ax, pred.R, pred.t, pred.size, K, colour="magenta")
     ax.set_xlim(0, W), ax.set_ylim(H, 0), ax.axis("off")
     ax.set_title(title or f"{pred.category}: predicted box and axes (crop dashed)", fontsize=9)
+    if nocs_map is not None:
+        _show_nocs(axes[1], nocs_map, "predicted NOCS map of the crop")
     fig.tight_layout()
     return fig
+
+
+def _show_nocs(ax, nocs_map, title: str) -> None:
+    """A NOCS map (H, W, 3), NaN where there is none, as colour (x red, y green, z blue) on white."""
+    ok = np.isfinite(nocs_map).all(-1)
+    ax.imshow(np.where(ok[..., None], np.clip(np.nan_to_num(nocs_map), 0, 1), 1.0), interpolation="nearest")
+    ax.set_title(title, fontsize=8)
+    ax.axis("off")
 
 
 def read_image(path, what: str) -> np.ndarray:
@@ -444,14 +509,17 @@ def render_prediction(pred: Prediction, viewmats, Ks, res: int) -> np.ndarray:
     return r.color.clamp(0, 1).numpy()
 
 
-def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views=None, title: str = ""):
-    """A figure: the crop with the predicted (and true) box and axes, the predicted NOCS at the points (and the
-    true NOCS), and the Gaussians rendered from two canonical views (beside the true views if given).
+def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views=None, title: str = "",
+                      nocs_map=None):  # fmt: skip
+    """A figure: the crop with the predicted (and true) box and axes, the predicted NOCS map (and the true
+    one), and the Gaussians rendered from two canonical views (beside the true views if given).
 
-    truth: optional {"R", "t", "size", "nocs" (N, 3) at pred's points}; views: optional (viewmats (2, 4, 4),
-    Ks (2, 3, 3), true images (2, h, w, 3) or None, res). Returns the matplotlib Figure.
+    nocs_map: the predicted NOCS of the crop's pixels (H, W, 3), NaN elsewhere (`dense_nocs`); without it the
+    panel shows the NOCS at pred's N points only, and says so. truth: optional {"R", "t", "size", "nocs"
+    (H, W, 3) map (NaN off the object) or (N, 3) at pred's points}; views: optional (viewmats (2, 4, 4),
+    Ks (2, 3, 3), true images (2, h, w, 3) or None, res). Returns a bare matplotlib Figure (no pyplot).
     """
-    import matplotlib.pyplot as plt
+    from matplotlib.figure import Figure
 
     from . import viz
 
@@ -465,7 +533,8 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
         + (2 if has_g else 0)
         + (2 if has_g and views and views[2] is not None else 0)
     )
-    fig, axes = plt.subplots(1, n_cols, figsize=(1.9 * n_cols, 2.3))
+    fig = Figure(figsize=(1.9 * n_cols, 2.3))
+    axes = fig.subplots(1, n_cols)
     axes[0].imshow(rgb, interpolation="nearest")
     axes[0].set_title("input crop", fontsize=8)
     axes[0].axis("off")
@@ -478,15 +547,18 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
         axes[1].set_xlim(0, W), axes[1].set_ylim(H, 0), axes[1].axis("off")
         axes[1].set_title("predicted box and axes", fontsize=8)
     k = 2
-    for name, nocs in [("predicted NOCS", pred.nocs)] + (
-        [("true NOCS", truth["nocs"])] if truth is not None and "nocs" in truth else []
-    ):
-        img = np.ones((H, W, 3))
-        c = np.floor(pred.uv).astype(int)
-        img[c[:, 1].clip(0, H - 1), c[:, 0].clip(0, W - 1)] = np.clip(nocs, 0, 1)
-        axes[k].imshow(img, interpolation="nearest")
-        axes[k].set_title(name, fontsize=8)
-        axes[k].axis("off")
+    panels = (
+        [("predicted NOCS map", nocs_map)] if nocs_map is not None else [("predicted NOCS, sampled points", pred.nocs)]
+    )
+    if truth is not None and "nocs" in truth:
+        panels.append(("true NOCS map" if np.ndim(truth["nocs"]) == 3 else "true NOCS, sampled points", truth["nocs"]))
+    for name, nocs in panels:
+        if np.ndim(nocs) == 2:  # (N, 3) at the points: paint their pixels only
+            img = np.full((H, W, 3), np.nan)
+            c = np.floor(pred.uv).astype(int)
+            img[c[:, 1].clip(0, H - 1), c[:, 0].clip(0, W - 1)] = nocs
+            nocs = img
+        _show_nocs(axes[k], nocs, name)
         k += 1
     if has_g:
         vm, Ks, true_imgs, res = views if views else (*canonical_cameras(2, 64), None, 64)
@@ -521,9 +593,6 @@ def save_figure(fig, path) -> None:
 def main(argv=None) -> int:
     """`python -m legau_min predict`: pose, size, NOCS and Gaussians for one RGB-D crop or one object in a full
     frame (--rgb --depth --mask --intrinsics --category), with a figure."""
-    import matplotlib
-
-    matplotlib.use("Agg")
     from .checkpoints import SHIPPED_CHECKPOINT
 
     ap = ArgumentParser(prog="python -m legau_min predict", description=main.__doc__)
@@ -562,9 +631,15 @@ def main(argv=None) -> int:
             raise BadInput(f"--rgb (a full frame) needs {', '.join(missing)} too")
         rgb, depth, mask = (read_image(getattr(a, k), f"--{k}") for k in ("rgb", "depth", "mask"))
         K = parse_intrinsics(a.intrinsics)
-        p = predict_frame(a.checkpoint, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
+        model = load_model(a.checkpoint)
+        p = predict_frame(model, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
                           instance=a.instance, pose_from=a.pose_from, seed=a.seed)  # fmt: skip
         category, frame = a.category, (rgb, opencv_to_ours(K))
+        c = crop_frame(*frame_inputs(rgb, depth, mask, K, a.depth_scale, a.instance))
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # predict_frame has warned about the same pixels
+            crop_nocs = dense_nocs(model, c["rgb"], c["depth"], c["mask"], c["K"], category, seed=a.seed,
+                                   check_principal_point=False)  # fmt: skip
     else:
         if a.input:
             if a.category is None:
@@ -580,7 +655,7 @@ def main(argv=None) -> int:
             category = a.category
         else:
             from .categories import CATEGORY_NAMES
-            from .data import DEPTH_UNIT, SAMPLES_DIR, LegauDataset
+            from .data import DEPTH_UNIT, NOCS_UNIT, SAMPLES_DIR, LegauDataset
 
             ds = LegauDataset(a.data or SAMPLES_DIR, a.split)
             if not 0 <= a.index < len(ds):
@@ -591,8 +666,13 @@ def main(argv=None) -> int:
             category = CATEGORY_NAMES[int(ds.instances["category_id"][rec["instance"]])]
             if a.category is not None and a.category != category:
                 raise BadInput(f"sample {a.index} is a {category}, not a {a.category}")
-            truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"]}
-        p = predict(a.checkpoint, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
+            true_nocs = np.where(rec["mask"][..., None], rec["nocs"] * NOCS_UNIT, np.nan)
+            truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"], "nocs": true_nocs}
+        model = load_model(a.checkpoint)
+        p = predict(model, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # predict has warned about the same pixels
+            crop_nocs = dense_nocs(model, rgb, depth, mask, K, category, seed=a.seed)
     np.set_printoptions(precision=4, suppress=True)
     print(f"{category}: pose from {p.pose_from}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
     print(f"  R =\n{p.R}\n  t (m) = {p.t}\n  size (m) = {p.size}")
@@ -611,10 +691,12 @@ def main(argv=None) -> int:
         with atomic_write(path, "w") as f:
             json.dump(rec, f, indent=1)
     if frame is not None:
-        fig = frame_figure(p, frame[0][..., :3], frame[1], title=f"{category}, pose from {p.pose_from}")
+        fig = frame_figure(p, frame[0][..., :3], frame[1], title=f"{category}, pose from {p.pose_from}",
+                           nocs_map=crop_nocs)  # fmt: skip
         figures = [("predict.png", fig)]
     else:
-        figures = [("predict.png", prediction_figure(p, rgb, K, truth, title=f"{category}, pose from {p.pose_from}"))]
+        fig = prediction_figure(p, rgb, K, truth, title=f"{category}, pose from {p.pose_from}", nocs_map=crop_nocs)
+        figures = [("predict.png", fig)]
     for name, fig in figures:
         save_figure(fig, out / name)
     print(f"wrote {out / 'prediction.json'}{' and ' + a.json if a.json else ''} and {out / 'predict.png'}")

@@ -125,3 +125,43 @@ def test_cli_writes_json_figure_and_ply(tmp_path, model):
     assert (tmp_path / "o" / "predict.png").stat().st_size > 1000
     means, quats, scales, opacities, colors = load_ply(tmp_path / "o" / "gaussians.ply")
     assert len(means) == model.cfg.n_gaussians and colors.shape[1] == 3 + model.cfg.feature_dim
+
+
+def test_dense_nocs_fills_every_valid_mask_pixel(sample):
+    from types import SimpleNamespace
+
+    from legau_min.encoder import load_image_encoder
+    from legau_min.model import LEGAU, Config
+    from legau_min.predict import dense_nocs
+    from legau_min.text import category_text_embeddings
+
+    torch.manual_seed(0)  # a model that reads 256 points, so that the crop takes several passes
+    model = LEGAU(Config.tiny(feature_dim=16, n_points=256), image_encoder=load_image_encoder()).eval()
+
+    depth = sample["depth"].copy()
+    depth.flat[np.flatnonzero(sample["mask"])[:7]] = 0.0  # no measurement there: no NOCS either
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        m = dense_nocs(model, sample["rgb"], depth, sample["mask"], sample["K"], "bottle", seed=3)
+        again = dense_nocs(model, sample["rgb"], depth, sample["mask"], sample["K"], "bottle", seed=3)
+    valid = sample["mask"] & (depth > 0)
+    assert valid.sum() > 2 * model.cfg.n_points  # several passes
+    assert np.array_equal(np.isfinite(m).all(-1), valid) and np.isnan(m[~valid]).all()
+    np.testing.assert_array_equal(m, again)
+    # With exactly N valid pixels there is one pass: the map is the NOCS head's output for those points,
+    # built here by hand (pinhole back-projection of the pixel centres, in the seed's order).
+    mask = np.zeros_like(sample["mask"])
+    mask.flat[np.flatnonzero(valid)[: model.cfg.n_points]] = True
+    one = dense_nocs(model, sample["rgb"], depth, mask, sample["K"], "bottle", seed=5)
+    pix = np.random.default_rng(5).permutation(np.flatnonzero(mask))
+    W, K = mask.shape[1], sample["K"].astype(np.float64)
+    u, v = pix % W + 0.5, pix // W + 0.5
+    z = depth.flat[pix]
+    pts = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    t = lambda a: torch.as_tensor(a, dtype=torch.float32)[None]  # noqa: E731
+    rgb = torch.as_tensor(sample["rgb"], dtype=torch.float32).permute(2, 0, 1)[None] / 255
+    b = SimpleNamespace(rgb=rgb, points=t(pts), uv=t(np.stack([u, v], 1)), category_id=torch.tensor([0]),
+                        text_emb=t(category_text_embeddings()[0]))  # fmt: skip
+    with torch.no_grad():
+        expect = model(b).nocs[0].double().numpy()
+    np.testing.assert_allclose(one.reshape(-1, 3)[pix], expect, atol=1e-6)
