@@ -247,6 +247,9 @@ def _cross(a, b):
 def rotation_6d_to_matrix(x, y_first=False):
     """Decode 6D rotations (..., 6) = [a1 (x column), a2 (y column)] into rotation matrices (..., 3, 3).
 
+    LEGAU paper, sec. 3.7, eq. 7: R = [r1_hat, r2_hat, r1_hat x r2_hat] (Zhou et al. 2019: x-first); the model
+    decodes y-first (below), which keeps the symmetry axis of y-symmetric objects exactly the supervised column.
+
     np/torch; the torch path is differentiable. Two orders (GUIDE section 2):
     - x-first (Zhou): x = a1/|a1|, z = normalize(x cross a2), y = z cross x.
     - y-first (GPV-Pose, AG-Pose): y = a2/|a2|, x = normalize(a1 - (a1.y) y), z = x cross y. The y column is

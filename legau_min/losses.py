@@ -1,4 +1,4 @@
-"""The training losses of LEGAU (paper section "Training Objectives"), batched, differentiable, in torch.
+"""The training losses of LEGAU (paper, sec. 3.8 "Training Objectives", eqs. 9-13), batched, differentiable.
 
 In reading order:
 - `nocs_loss`: Smooth-L1 on NOCS, symmetry-aware (the best rotation about y has a closed form), and
@@ -102,6 +102,9 @@ def nocs_loss(
 ) -> torch.Tensor:
     """Smooth-L1 NOCS loss, symmetry-aware: a scalar.
 
+    Paper, sec. 3.8, eq. 9: L_nocs = SmoothL1(X_hat, X*). Differences: for y-symmetric samples X* is first turned
+    about y to match the prediction (the paper does not say how it treats symmetry), and beta = 0.1.
+
     Supervises the NOCS head: every observed point's coordinate in the canonical frame, which is what the
     NOCS + Umeyama pose baseline and the local tokens' geometry rest on.
     pred_nocs, gt_nocs: (B, N, 3) in [0, 1];  sym: B labels ("none" or "y-cone");  mask: (B, N) bool.
@@ -174,6 +177,9 @@ def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor, scale: torch.Tenso
 
 def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym, scale=None) -> dict[str, torch.Tensor]:
     """The three pose terms {"rot", "trans", "size"} (scalars); L_pose is their sum (see `total_loss`).
+
+    Paper, sec. 3.8, eq. 10: L_pose = L1(R, R*) + L1(t, t*) + L1(s, s*), R in its 6D form. Differences: only the
+    y column for y-symmetric samples (`rotation_loss`), and t and s in canonical units when `scale` is given.
 
     scale: (B,) object diagonals in metres for translation and size in canonical units (training passes it), or
     None for metres.
@@ -253,6 +259,8 @@ def _check_images(render: torch.Tensor, target: torch.Tensor, name: str) -> None
 def rgb_losses(render_rgb: torch.Tensor, target_rgb: torch.Tensor) -> dict[str, torch.Tensor]:
     """The photometric terms {"rgb_l1", "rgb_ssim"} (scalars): L1 and 1 - SSIM, over whole views.
 
+    Paper, sec. 3.8, eq. 11: L_rgb = ||I~ - I||_1 + lambda_ssim SSIM(I~, I); here with 1 - SSIM (below).
+
     render_rgb, target_rgb: (B, V, 3, h, w) in [0, 1], the splatted canonical Gaussians and the ground-truth
     render of the same view (background 0 in both). Supervises the Gaussians' colour, and through alpha their
     opacity and geometry. No mask: the empty background is part of the target, so Gaussians that spill past
@@ -308,6 +316,9 @@ def feature_loss(
     render_feat: torch.Tensor, target_feat: torch.Tensor, mask: torch.Tensor, eps: float = 1e-8
 ) -> torch.Tensor:
     """1 - cosine similarity between rendered and target features, on ground-truth-mask pixels: a scalar.
+
+    Paper, sec. 3.8, eq. 12: L_feat = 1 - cos(F~_i, F_i), F_i the DINOv2 features of the true view. Differences:
+    F_i from the small frozen encoder reduced by its PCA (encoder.feature_targets), and only on mask pixels.
 
     render_feat, target_feat: (B, V, C_f, h, w), the splatted Gaussian features and the frozen image
     encoder's PCA-reduced features of the same ground-truth view; mask: (B, V, 1, h, w) bool. Supervises the
@@ -378,7 +389,8 @@ class LossWeights:
 
     @classmethod
     def paper(cls, **kw) -> LossWeights:
-        """The paper's weights and its plain sum: no silhouette term, depth 0.02, full rendered gradient in the trunk."""
+        """The paper's weights (sec. 4: nocs 2.0, pose 0.3, rgb 5.0, ssim 1.0, depth 0.02, feature 0.3) and its plain
+        sum: no silhouette term, the full rendered gradient in the trunk."""
         return cls(**{**dict(depth=0.02, mask=0.0, render_to_trunk=1.0), **kw})
 
 
@@ -398,6 +410,10 @@ def total_loss(
     terms: dict[str, torch.Tensor], weights: LossWeights | None = None
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Weighted sum of named loss terms -> (total scalar, the terms dict).
+
+    Paper, sec. 3.8, eq. 13: L_total = lambda_nocs L_nocs + lambda_pose L_pose + lambda_a L_rgb + lambda_f L_feat
+    (sec. 4 adds lambda_ssim and a depth weight lambda_d; `LossWeights.paper()` has the paper's values).
+    Differences: a silhouette term, and the default `LossWeights` balance the terms (see its docstring).
 
     terms: any subset of LOSS_TERMS (a step that renders nothing passes only the NOCS and pose terms; a
     missing term adds nothing). An unknown name is an error rather than a silently ignored loss. A

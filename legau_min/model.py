@@ -1,4 +1,8 @@
-"""The LEGAU model in one file, in the order the paper describes it (LEGAU.tex, section 3).
+"""The LEGAU model in one file, in the order the paper describes it (section 3, "Method").
+
+The paper: "LEGAU: Learning Semantic Gaussian Priors for Scalable Category-level Pose Estimation" (Xu et al.; its source is not in this repository). Sections are cited by number and title,
+equations by their number in the paper (numbered in order: eq. 1 is the alternating-attention block), and
+each function's docstring states the equation it implements and where this code differs.
 
 Given a cropped RGB image, the partial point cloud from depth (N points, camera frame, metres), the
 pixel of each point and the category's text embedding, LEGAU predicts the NOCS of every point, the
@@ -6,12 +10,12 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
 
     1. Config                          every size and switch, with three presets (tiny, small, paper)
     2. building blocks                 MLP, Fourier features, Attention (qk-norm), LayerScale
-    3. local embedding  (sec. 3.3)     frozen image features at the points + PointNet, grouped into R*R tokens
-    4. text embedding   (sec. 3.3)     the category prompt's sentence embedding, as tokens or as AdaLN
-    5. field embedding  (sec. 3.3)     learnable triplane xy, xz, yz of R x R texels, each texel a token
-    6. backbone         (sec. 3.4)     L alternating blocks: global attention, local attention, text step, MLP
-    7. Gaussian decoder (sec. 3.5)     K grid centres, triplane sampled there, MLP to Gaussian attributes
-    8. NOCS and pose heads (sec. 3.6)  NOCS per point; rotation (6D), translation and size from pooled features
+    3. local embedding  (sec. 3.4)     frozen image features at the points + PointNet, grouped into R*R tokens
+    4. text embedding   (sec. 3.4)     the category prompt's sentence embedding, as tokens or as AdaLN
+    5. field embedding  (sec. 3.4)     learnable triplane xy, xz, yz of R x R texels, each texel a token
+    6. backbone         (sec. 3.5)     L alternating blocks: global attention, local attention, text step, MLP
+    7. Gaussian decoder (sec. 3.6)     K grid centres, triplane sampled there, MLP to Gaussian attributes
+    8. NOCS and pose heads (sec. 3.7)  NOCS per point; rotation (6D), translation and size from pooled features
     9. LEGAU                           the module that wires 3-8 together, and the checks on its input
 
 References: LEGAU (the paper beside the GUIDE); VGGT (alternating attention, qk-norm, LayerScale);
@@ -282,6 +286,11 @@ class PointEncoder(nn.Module):
 class LocalEmbedding(nn.Module):
     """The paper's local embedding phi_L: image + geometry per point, grouped into M = R*R tokens.
 
+    Paper, sec. 3.4 "Multimodal Representation": F_rgb = F_vis(I) (H' x W' x C), F_pc = F_geo(P) (N x C), and
+    "we then sample and align corresponding spatial locations" into phi_L (K x C_f). Here F_rgb is sampled at
+    each point's pixel (encoder.sample_features), concatenated with PointEncoder's F_pc and fused by an MLP;
+    the paper leaves the grouping open, so the N fused points are pooled into M tokens as described below.
+
     forward(points (B, N, 3) centred and scaled, img (B, N, C_img) image features at the points) returns
       tokens  (B, M, C): the mean fused feature of each token's Voronoi cell (the points nearer to its
         centre than to any other), plus Fourier features of its centre;
@@ -327,6 +336,10 @@ class LocalEmbedding(nn.Module):
 class TextEmbedding(nn.Module):
     """The category prompt(s) phi_C, projected to the token width.
 
+    Paper, sec. 3.4 "Multimodal Representation": a CLIP text embedding phi_C (1 x C) of the category label.
+    Here: the shipped MiniLM embeddings of T prompt variants (text.py), and by default used by adaLN rather
+    than by cross-attention to one token (see the module docstring for why).
+
     text_emb: (B, T, D) sentence embeddings of the category's T prompt variants (prompt 0 is the paper's).
     Returns tokens (B, T', C) for cross-attention (T' = 1 in "cross1" mode, T in "cross" mode) and the
     vector (B, C) of prompt 0 for "adaln" mode. This is the model's only knowledge of the category.
@@ -353,7 +366,10 @@ PLANE_AXES = ((0, 1), (0, 2), (1, 2))
 
 
 def sample_triplane(planes: torch.Tensor, xyz: torch.Tensor) -> torch.Tensor:
-    """Sum over the planes xy, xz, yz of bilinear samples at the projections of xyz (paper eq. 3).
+    """Sum over the planes xy, xz, yz of bilinear samples at the projections of xyz.
+
+    Paper, sec. 3.6 "Gaussians Decoder", eq. 2: psi_k = sum over p in {xy, yz, zx} of Interp(Phi_p, x_k).
+    The paper's zx plane is our xz (the same plane, axes swapped); EG3D's released code has no yz plane.
 
     planes: (B, 3, C, R, R); plane p's texel [j, i] (row j, column i) has its centre at
       (u, v) = ((i + 0.5)/R - 0.5, (j + 0.5)/R - 0.5), where (u, v) = (x, y), (x, z), (y, z) for p = 0, 1, 2.
@@ -401,6 +417,9 @@ def sample_triplane_grid(planes: torch.Tensor, weights: tuple) -> torch.Tensor:
 class TriplaneField(nn.Module):
     """The field embedding Phi_G: three learnable planes of R x R texels with C_F channels.
 
+    Paper, sec. 3.4: Phi_G = {Phi_xy, Phi_yz, Phi_zx} in R^(3 x H_f x W_f x C_f), learnable (one for all
+    samples; the transformer makes it sample-specific). Here planes xy, xz, yz (see `sample_triplane`).
+
     tokens(B) -> (B, 3 R^2, C): each texel is a token, projected from C_F to the width C, plus a fixed 2D
     Fourier encoding of its centre (through a learned linear map), so attention sees the geometry from the
     start; the group embedding that tells the three planes apart is added by the model.
@@ -430,7 +449,12 @@ class TriplaneField(nn.Module):
 
 
 class AlternatingBlock(nn.Module):
-    """One alternating block over the token sequence (paper eq. 2, plus an MLP):
+    """One alternating block over the token sequence (paper, sec. 3.5 "Unified Transformer Backbone", eq. 1):
+
+        T' = GlobalAttn(LN(T)) + T,   T'' = LocalAttn(LN(T')) + T',   T+ = CrossAttn(LN(T''), phi_C) + T''.
+
+    Differences: every branch is scaled by LayerScale, an MLP sub-layer follows (VGGT's blocks have one), and
+    the text step is adaLN by default (`text_mode`) instead of cross-attention. What runs:
 
         x = x + GlobalAttn(LN(x))              all G*M tokens of a sample attend to each other
         x = x + LocalAttn(LN(x))               within each group: (B, G*M, C) -> (B*G, M, C), one reshape
@@ -487,7 +511,12 @@ class AlternatingBlock(nn.Module):
 
 
 class GaussianDecoder(nn.Module):
-    """Feature Gaussians from the refined triplane (paper section 3.5), in the canonical cube [-0.5, 0.5]^3.
+    """Feature Gaussians from the refined triplane, in the canonical cube [-0.5, 0.5]^3.
+
+    Paper, sec. 3.6 "Gaussians Decoder", eq. 3: {mu_k, sigma_k, alpha_k, q_k, c_k, f_k} = MLP_dec(psi_k), with
+    psi_k from eq. 2 at K grid centres x_k. Differences: mu_k is the grid centre plus a bounded offset (not a
+    free position), each attribute goes through a bounded activation, and the colour is a residual around
+    the observed points' mean colour (the paper leaves the activations open). What it returns:
 
     forward(plane_tokens: (B, 3, R, R, C)) -> dict of (B, K, .) tensors:
       means (B, K, 3)      grid centre + offset, |offset| <= offset_cells cells per axis (tanh bound)
@@ -553,7 +582,11 @@ class GaussianDecoder(nn.Module):
 
 
 class NOCSHead(nn.Module):
-    """NOCS per point from the refined local tokens (paper eq. 5).
+    """NOCS per point from the refined local tokens.
+
+    Paper, sec. 3.7 "NOCS and Pose Decoders", eq. 5: X_hat = MLP_nocs(t_L), X_hat in R^(N x 3). Differences: the
+    M refined tokens are interpolated to the N points first, the MLP also reads each point's pre-transformer
+    feature, and its output is a residual around the cube's centre 0.5.
 
     forward(point_tokens (B, N, C) refined tokens interpolated to the points, point_feats (B, N, C) the
     pre-transformer fused features (skip connection: the tokens are coarse, the points are not))
@@ -569,7 +602,12 @@ class NOCSHead(nn.Module):
 
 
 class PoseHead(nn.Module):
-    """Rotation (6D), translation and size from concat[MLP(tokens), MLP(NOCS), MLP(points)] (paper eq. 6-8).
+    """Rotation (6D), translation and size from concat[MLP(tokens), MLP(NOCS), MLP(points)].
+
+    Paper, sec. 3.7 "NOCS and Pose Decoders": eq. 6 f_pose = concat[MLP(t_L), MLP(X_hat), MLP(P)]; eq. 7
+    R = [r1_hat, r2_hat, r1_hat x r2_hat], (r1, r2) = MLP_R(f_pose); eq. 8 t = MLP_t(f_pose), s = MLP_s(f_pose).
+    Differences: f_pose is per point and pooled (below); R is decoded y-first (geometry.rotation_6d_to_matrix);
+    t and s are residuals from the points' centroid and the category's mean size (GPV-Pose, AG-Pose).
 
     forward(tokens (B, M, C) refined local tokens, interp (B, N, M) the local embedding's propagation matrix,
     nocs (B, N, 3), points (B, N, 3) centred and scaled) -> (rot6d (B, 6), dt (B, 3), ds (B, 3)).

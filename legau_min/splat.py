@@ -206,7 +206,9 @@ def _rotation(quats: torch.Tensor) -> torch.Tensor:
 
 
 def covariance_3d(quats: torch.Tensor, scales: torch.Tensor) -> torch.Tensor:
-    """(..., 4) w-first quaternions (any norm; zero means identity) and (..., 3) scales -> (..., 3, 3) R S S^T R^T."""
+    """(..., 4) w-first quaternions (any norm; zero means identity) and (..., 3) scales -> (..., 3, 3) R S S^T R^T.
+
+    The anisotropic covariance Sigma_k of the paper's sec. 3.3 (3DGS, Kerbl et al. 2023, eq. 6), from q_k, sigma_k."""
     M = _rotation(quats) * scales[..., None, :]  # R S: column k of R times scale k
     return M @ M.transpose(-1, -2)
 
@@ -227,7 +229,7 @@ def project_gaussians(
     """EWA projection of B x N Gaussians (gsplat's `fully_fused_projection`, pinhole camera).
 
     means (B, N, 3), quats (B, N, 4), scales (B, N, 3), opacities (B, N), viewmat (B, 4, 4), K (B, 3, 3).
-    The 2D covariance is Sigma' = J W Sigma W^T J^T + eps2d I (Zwicker et al. 2001, eq. 31; 3DGS eq. 5).
+    The 2D covariance is Sigma' = J W Sigma W^T J^T + eps2d I (EWA splatting, Zwicker et al. 2001; 3DGS, Kerbl et al. 2023, eq. 5).
     """
     W, tv = viewmat[:, None, :3, :3], viewmat[:, None, :3, 3]  # (B, 1, 3, 3), (B, 1, 3): shared by the N
     x, y, z = ((W @ means[..., None])[..., 0] + tv).unbind(-1)  # camera frame, (B, N) each
@@ -413,6 +415,10 @@ def rasterize(
     background=None, near_plane=0.01, eps2d=0.3, antialiased=False, tile_size=16,
 ) -> RasterOutput:  # fmt: skip
     """Render N 3D Gaussians into one image, or B sets of Gaussians into B images in one call.
+
+    Paper, sec. 3.6 "Gaussians Decoder", eq. 4: (I~_i, D~_i, F~_i) = Render(G~, T_i), the features composited
+    with the colours' weights; sec. 3.3 "Preliminary: Feature 3D Gaussians": G_k = (mu_k, Sigma_k, alpha_k,
+    c_k, f_k). Here `colors` carries c_k and f_k together, and D~ is the expected depth (RasterOutput.depth).
 
     means (N, 3) world; quats (N, 4) w-first, any norm; scales (N, 3) linear, >= 0; opacities (N,) in [0, 1];
     colors (N, C), any C >= 1 (RGB, features, or both); viewmat (4, 4) world-to-camera, OpenCV axes; K (3, 3)

@@ -131,7 +131,8 @@ def warmup_steps(tc: TrainConfig) -> int:
 
 def warmup_cosine(step: int, steps: int, lr: float, warmup: int, min_lr_ratio: float) -> float:
     """Learning rate of step `step` (0-based) of `steps`: a linear warm-up to `lr` over `warmup` steps, then a
-    cosine from `lr` down to `min_lr_ratio * lr` at the last step (the schedule of every trainer here):
+    cosine from `lr` down to `min_lr_ratio * lr` at the last step (the schedule of every trainer here; the
+    paper, sec. 4 "Implementation Details", names AdamW with a cosine decay, and no warm-up):
         lr_s = lr (s + 1) / warmup                                       for s < warmup,
         lr_s = lr (r + (1 - r) (1 + cos(pi p)) / 2),  p = (s - warmup) / (steps - warmup)   after.
     """
