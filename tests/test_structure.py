@@ -60,7 +60,7 @@ def test_find_cycle_finds_one():
     assert find_cycle({"a": {"b"}, "b": set()}) is None
 
 
-def test_the_graph_sees_lazy_imports(tmp_path):
+def test_the_graph_sees_lazy_imports():
     # the known lazy edges must be in the graph, or the acyclicity test below would prove nothing
     g = import_graph()
     assert "load_checkpoint" in (PKG / "predict.py").read_text() and "checkpoints" in g["predict"]
