@@ -130,9 +130,9 @@ def score_checkpoint(ckpt, test_data, pose_from: str = "head", refine: int = 0, 
     """
     import torch
 
+    from .checkpoints import load_checkpoint
     from .data import LegauDataset
     from .evaluate import canonical_medoid_surfaces, evaluate_indices
-    from .train import load_checkpoint
 
     torch.set_num_threads(1)
     model, _ = load_checkpoint(ckpt)
