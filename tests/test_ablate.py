@@ -112,3 +112,32 @@ def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data
         main(argv)
     with pytest.raises(BadInput, match="stale run of other settings"):
         main([*argv[:-4], "--steps", "4", "--val-samples", "2", "--resume"])
+
+
+def test_resume_continues_a_half_finished_run_from_its_last_checkpoint(tiny_data, tmp_path, capsys):
+    from legau_min.train import TrainConfig, read_checkpoint, train
+
+    out = tmp_path / "o"
+    argv = ["--config", "tiny", "--data", str(tiny_data), "--out", str(out), "--arms", "full,no_field", "--seeds", "0",
+            "--steps", "4", "--val-samples", "2", "--parallel", "1"]  # fmt: skip
+    assert main(argv) == 0
+    run, done = out / "runs" / "full" / "seed0", out / "runs" / "no_field" / "seed0" / "result.json"
+    stamp = done.stat().st_mtime_ns
+    # make full/seed0 half-finished, as a stopped study leaves it: no result yet, last.pt at step 2 of 4
+    (run / "result.json").unlink()
+    s = json.loads((run / "job.json").read_text())
+
+    def stop(step, _):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    tc = TrainConfig(config="tiny", data=s["data"], out=str(run), steps=4, seed=0, val_every=0, val_samples=2,
+                     progress=False)  # fmt: skip
+    train(tc, log=lambda *_: None, callback=stop, overwrite=True)
+    assert read_checkpoint(run / "last.pt")["step"] == 2
+    capsys.readouterr()
+    assert main([*argv, "--resume"]) == 0
+    assert "1 finished run(s) skipped: no_field/seed0" in capsys.readouterr().out
+    assert done.stat().st_mtime_ns == stamp  # the finished run is untouched
+    assert "resumed" in (run / "train.out").read_text() and read_checkpoint(run / "last.pt")["step"] == 4
+    assert json.loads((run / "result.json").read_text())["step"] == 4
