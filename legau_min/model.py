@@ -206,7 +206,7 @@ class Attention(nn.Module):
         return self.proj(out.transpose(1, 2).reshape(x.shape))
 
     def weights(self, x: torch.Tensor, ctx: torch.Tensor | None = None) -> torch.Tensor:
-        """The attention map softmax(q k^T / sqrt(hd)), (B, H, S, T), for inspection (notebook 03)."""
+        """The attention map softmax(q k^T / sqrt(hd)), (B, H, S, T), for inspection (notebook 04)."""
         q, k, _ = self._qkv(x, ctx)
         return torch.softmax(q @ k.transpose(-1, -2) / math.sqrt(self.head_dim), -1)
 
