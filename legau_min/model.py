@@ -631,6 +631,22 @@ class LEGAUOutput:
     extras: dict = field(default_factory=dict)  # anything else a caller asked to inspect
 
 
+@dataclass
+class LEGAUTokens:
+    """The token sequence that enters the first alternating block, with what the heads reuse (`LEGAU.tokens`)."""
+
+    sequence: torch.Tensor  # (B, G*M, C) [plane xy | plane xz | plane yz | local], group embeddings added
+    n_groups: int  # what forward passes to every block as G: len([planes, local]) = 2 with the field, 1 without
+    points: torch.Tensor  # (B, N, 3) the points centred on their centroid and divided by Config.point_scale
+    centroid: torch.Tensor  # (B, 3) metres: the translation is predicted relative to it
+    point_feats: torch.Tensor  # (B, N, C) fused per-point features (the NOCS head's skip connection)
+    centre_idx: torch.Tensor  # (B, M) int64: the point at the centre of each local token
+    interp: torch.Tensor  # (B, N, M) propagation matrix from the M local tokens back to the N points
+    point_rgb: torch.Tensor  # (B, N, 3) the crop's colour at each point's pixel
+    text_tokens: torch.Tensor | None = None  # (B, T, C) for the cross modes
+    text_vec: torch.Tensor | None = None  # (B, C) for adaln
+
+
 def scale_grad(x: torch.Tensor, factor: float) -> torch.Tensor:
     """x in the forward pass; factor * (incoming gradient) in the backward pass.
 
@@ -777,10 +793,47 @@ class LEGAU(nn.Module):
         share of the rendered gradient is scaled with the trunk's.
         Returns a LEGAUOutput (shapes in its definition)."""
         cfg = self.cfg
+        t = self.tokens(batch, image_features)  # the embeddings, assembled into one sequence
+        B, R, M = len(t.sequence), cfg.plane_res, cfg.n_local
+        centroid, p, point_feats, centre_idx, interp = t.centroid, t.points, t.point_feats, t.centre_idx, t.interp
+        x = t.sequence
+        for blk in self.blocks:
+            x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
+        x = self.norm(x)
+        local = x[:, -M:]  # (B, M, C) refined local embedding
+
+        # NOCS and pose
+        point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
+        nocs = self.nocs_head(point_tokens, point_feats)
+        rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
+        out = LEGAUOutput(
+            nocs=nocs,
+            rot6d=rot6d,
+            rotation=rotation_6d_to_matrix(rot6d, y_first=True),
+            translation=centroid + cfg.point_scale * dt,
+            size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
+            local_tokens=local,
+            local_index=centre_idx,
+        )
+        if self.field is not None:
+            out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
+            base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
+            for k, v in self.gaussians(scale_grad(out.plane_tokens, field_grad_scale), base).items():
+                setattr(out, k, v)
+        return out
+
+    def tokens(self, batch, image_features: torch.Tensor | None = None) -> LEGAUTokens:
+        """The first stage of `forward`: the embeddings assembled into one token sequence (a LEGAUTokens).
+
+        The local embedding (frozen image features at the points' pixels, PointNet on the centred points, Voronoi
+        pooling into M tokens), the field's 3 M plane tokens with their group embeddings, and the text, before
+        any alternating block. `forward` starts with exactly this call.
+        """
+        cfg = self.cfg
         check_batch(batch, cfg, image_features)
         rgb, points, uv = batch.rgb, batch.points, batch.uv
         B, _, H, W = rgb.shape
-        R, M = cfg.plane_res, cfg.n_local
+        M = cfg.n_local
 
         # local embedding: frozen image features at the points' pixels, PointNet on the centred points
         with torch.no_grad():
@@ -800,27 +853,6 @@ class LEGAU(nn.Module):
             groups.insert(0, planes.flatten(1, 2))
         x = torch.cat(groups, 1)  # (B, G*M, C)
         text_tokens, text_vec = self.text(batch.text_emb) if self.text is not None else (None, None)
-        for blk in self.blocks:
-            x = blk(x, len(groups), text_tokens, text_vec)
-        x = self.norm(x)
-        local = x[:, -M:]  # (B, M, C) refined local embedding
-
-        # NOCS and pose
-        point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
-        nocs = self.nocs_head(point_tokens, point_feats)
-        rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
-        out = LEGAUOutput(
-            nocs=nocs,
-            rot6d=rot6d,
-            rotation=rotation_6d_to_matrix(rot6d, y_first=True),
-            translation=centroid + cfg.point_scale * dt,
-            size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
-            local_tokens=local,
-            local_index=centre_idx,
+        return LEGAUTokens(
+            x, len(groups), p, centroid, point_feats, centre_idx, interp, point_rgb, text_tokens, text_vec
         )
-        if self.field is not None:
-            out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
-            base = point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
-            for k, v in self.gaussians(scale_grad(out.plane_tokens, field_grad_scale), base).items():
-                setattr(out, k, v)
-        return out

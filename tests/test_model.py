@@ -429,6 +429,48 @@ def test_precomputed_image_features_give_the_same_output(tiny):
     assert (o3.nocs - o1.nocs).abs().max() > 1e-5  # the image does reach the NOCS
 
 
+def test_tokens_are_the_sequence_forward_refines(tiny):
+    """LEGAU.tokens is forward's first stage: running the blocks, the norm and the heads on it by hand gives forward's
+    output exactly, and the sequence is [plane xy | plane xz | plane yz | local], each group with its embedding."""
+    b = make_batch(2)
+    cfg, M = tiny.cfg, tiny.cfg.n_local
+    with torch.no_grad():
+        t = tiny.tokens(b)
+        out = tiny(b)
+        x = t.sequence
+        for blk in tiny.blocks:
+            x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
+        local = tiny.norm(x)[:, -M:]
+        nocs = tiny.nocs_head(t.interp @ local, t.point_feats)
+        planes = tiny.field.tokens(2).view(2, 3, M, -1) + tiny.group_embed[:3, None]
+        pooled, _, idx, interp = tiny.local(t.points, torch.cat([tiny_img(tiny, b), t.point_rgb], -1))
+    assert t.sequence.shape == (2, 4 * M, cfg.width)
+    assert torch.equal(local, out.local_tokens) and torch.equal(nocs, out.nocs)
+    assert torch.equal(t.sequence[:, : 3 * M], planes.flatten(1, 2))
+    assert torch.equal(t.sequence[:, 3 * M :], pooled + tiny.group_embed[3])
+    assert (
+        torch.equal(t.centre_idx, out.local_index) and torch.equal(t.interp, interp) and torch.equal(idx, t.centre_idx)
+    )
+    assert torch.allclose(t.centroid, b.points.mean(1)) and torch.allclose(t.interp.sum(-1), torch.ones(2, 1024))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="forward passes n_groups = len([planes, local]) = 2, so local attention runs within [xy, xz] and "
+    "[yz, local], not within each of the 4 groups that the docstrings and notebook 04 describe; fixing it changes "
+    "what the shipped checkpoints were trained with, so it waits for a retrain",
+)
+def test_local_attention_runs_within_each_of_the_four_groups(tiny):
+    assert tiny.tokens(make_batch(2)).n_groups == 4
+
+
+def tiny_img(model, b):
+    """The frozen image features sampled at the points' pixels, as forward computes them."""
+    from legau_min.encoder import sample_features
+
+    return sample_features(model.image_encoder(b.rgb), b.uv, b.rgb.shape[-2:])
+
+
 # --- bad input -----------------------------------------------------------------------------------------
 
 
