@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 
+from .distributed import mean_denominator
 from .geometry import matrix_to_rotation_6d
 
 LOSS_SYMMETRIES = ("none", "y-cone")
@@ -41,9 +42,10 @@ def _check_sym(sym: list[str], batch: int) -> torch.Tensor:
 
 
 def _masked_mean(x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
-    """Mean of x over the True entries of mask (broadcast to x); 0 (zero gradient) if there are none."""
+    """Mean of x over the True entries of mask (broadcast to x); 0 (zero gradient) if there are none.
+    Under DDP the count is summed over the ranks (distributed.mean_denominator), so N ranks give one big batch's mean."""
     m = mask.to(x.dtype).expand_as(x)
-    return (x * m).sum() / m.sum().clamp_min(1.0)
+    return (x * m).sum() / mean_denominator(m.sum())
 
 
 # --- NOCS ------------------------------------------------------------------------------------------

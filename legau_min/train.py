@@ -39,6 +39,7 @@ Choices the paper leaves open (or that a CPU forces), decided here:
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import math
@@ -52,7 +53,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from . import distributed
 from .data import SAMPLES_DIR, LegauDataset
+from .devices import add_device_arg, module_device
 from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
 from .files import atomic_write, folder_lock, read_tagged
 from .losses import (
@@ -69,6 +72,7 @@ from .losses import (
     total_loss,
 )
 from .model import LEGAU, Config
+from .splat_gsplat import BACKENDS, check_backend
 
 # --------------------------------------------------------------------------------------------------
 # 1. TrainConfig
@@ -102,6 +106,8 @@ class TrainConfig:
     max_minutes: float = 0.0  # stop (and save) once training time exceeds this, a guard for a budget (0 = off)
     cache: bool = True  # write the feature caches beside the dataset (never for the shipped data_samples)
     progress: bool = True  # tqdm progress bar
+    device: str = "auto"  # auto (CUDA when available) | cpu | cuda; under torchrun each process on cuda:LOCAL_RANK
+    splat_backend: str = "torch"  # torch (splat.rasterize, any device) | gsplat (CUDA only, the [gsplat] extra)
     weights: LossWeights = field(default_factory=LossWeights)  # loss weights and balance (paper's: LossWeights.paper())
     model: dict = field(default_factory=dict)  # overrides of the preset's Config fields, e.g. {"width": 96}
 
@@ -228,7 +234,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
         enc = freeze(ConvEncoder(_config_from_dict(EncoderConfig, blob["encoder_config"], "encoder config", path)))
     model = LEGAU(cfg, image_encoder=enc)
     try:
-        model.load_state_dict(blob["state_dict"])
+        model.load_state_dict(distributed.strip_module_prefix(blob["state_dict"]))  # a DDP-saved file too
     except RuntimeError as e:
         raise BadFile(
             f"{path}: its weights do not fit the model its config describes (written by another version of "
@@ -344,15 +350,18 @@ def step_choices(step: int, tc: TrainConfig, n_samples: int, n_views: int) -> tu
 
 
 def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels: str = "rgb+feat",
-                     detach_feature_geometry: bool = False):  # fmt: skip
+                     detach_feature_geometry: bool = False, backend: str = "torch"):  # fmt: skip
     """Splat the canonical Gaussians of batch rows `rows` (S,) from S x Vr views in one batched call.
 
     out: LEGAUOutput; viewmats (S, Vr, 4, 4), Ks (S, Vr, 3, 3). Returns dict rgb (S, Vr, 3, h, w), depth
     (S, Vr, 1, h, w) expected depth, alpha (S, Vr, 1, h, w) and, if the model has features, feat
     (S, Vr, C_f, h, w). With detach_feature_geometry the features are splatted in a second call with
-    detached geometry (the feature loss then trains only the feature channels).
+    detached geometry (the feature loss then trains only the feature channels). backend: "torch" | "gsplat"
+    (splat_gsplat.rasterizer).
     """
-    from .splat import rasterize
+    from .splat_gsplat import rasterizer
+
+    rasterize = rasterizer(backend)
 
     S, Vr = viewmats.shape[:2]
 
@@ -401,16 +410,17 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         stats["opaque_min"] = -1 if out.opacities is None else int((out.opacities.detach() >= 0.5).sum(1).min())
     S = len(views)
     if S and out.means is not None:
-        rows = torch.arange(S)
-        v = torch.as_tensor(views)
+        rows = torch.arange(S, device=b.sup_rgb.device)
+        v = torch.as_tensor(views, device=rows.device)
         h, w = b.sup_rgb.shape[-2:]
         r = render_gaussians(out, rows, b.sup_viewmat[rows[:, None], v], b.sup_K[rows[:, None], v], w, h,
-                             detach_feature_geometry=not tc.weights.feature_grad_to_geometry)  # fmt: skip
+                             detach_feature_geometry=not tc.weights.feature_grad_to_geometry,
+                             backend=tc.splat_backend)  # fmt: skip
         mask = b.sup_mask[rows[:, None], v]
         terms.update(rgb_losses(r["rgb"], b.sup_rgb[rows[:, None], v]))
         terms["depth"] = depth_loss(r["depth"], b.sup_depth[rows[:, None], v], mask)
         if "feat" in r:
-            terms["feature"] = feature_loss(r["feat"], targets[:S][torch.arange(S)[:, None], v], mask)
+            terms["feature"] = feature_loss(r["feat"], targets[:S][rows[:, None], v], mask)
         if tc.weights.mask:
             terms["mask"] = silhouette_loss(r["alpha"], mask)
     if timings is not None:
@@ -459,19 +469,28 @@ def clip_gradients(model: LEGAU, tc: TrainConfig) -> dict:
 
 
 def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings: dict | None = None) -> dict:
-    """One optimiser step (step is 0-based); returns the float loss terms plus 'total', 'lr', 'grad_norm'."""
+    """One optimiser step (step is 0-based); returns the float loss terms plus 'total', 'lr', 'grad_norm'.
+
+    model: a LEGAU on any device, or its DDP wrapper (distributed.wrap): this rank then takes its share of the
+    step's batch (distributed.shard_step), the masked means count every rank's pixels, DDP averages the
+    gradients, and the returned numbers are combined over the ranks (the one-process values).
+    """
     t0 = time.perf_counter()
+    ranks, device = distributed.ranks_of(model), module_device(model)
     idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
+    idx, views = distributed.shard_step(idx, views, ranks)
     b, feats, targets = data.batch(idx)
+    b, feats, targets = b.to(device), feats.to(device), targets.to(device)
     t1 = time.perf_counter()
     stats = {}
-    terms = loss_terms(model, b, feats, targets, views, tc, timings, stats)
+    with distributed.sharded_means(ranks):
+        terms = loss_terms(model, b, feats, targets, views, tc, timings, stats)
     total, _ = total_loss(terms, tc.weights)
     t2 = time.perf_counter()
     opt.zero_grad(set_to_none=True)
     total.backward()
     t3 = time.perf_counter()
-    gn = clip_gradients(model, tc)
+    gn = clip_gradients(distributed.unwrap(model), tc)  # the gradients DDP averaged: the same on every rank
     lr = lr_at(step, tc)
     for g in opt.param_groups:
         g["lr"] = lr
@@ -484,7 +503,7 @@ def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings:
     res.update(total=float(total.detach()), lr=lr, grad_norm=gn["all"], opaque_min=stats["opaque_min"])
     if "field" in gn:
         res["grad_norm_field"] = gn["field"]
-    return res
+    return distributed.combine(res, ranks)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -561,6 +580,10 @@ def validate(model: LEGAU, data: TrainData, n: int) -> dict:
     return evaluate_indices(model, data.ds, idx, pose_from="head", features=data.feats)["overall"]
 
 
+def _silent(*args, **kw) -> None:
+    """The `log` of ranks other than 0."""
+
+
 class _Interrupt:
     """Turns SIGTERM into KeyboardInterrupt while training, so `kill PID` saves a checkpoint like Ctrl-C."""
 
@@ -613,20 +636,38 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
     tc.data; with tc.val_samples = 0 no validation runs). callback(step, result) runs after every step; raising
     KeyboardInterrupt in it stops the run like Ctrl-C (a checkpoint is saved). tc.max_minutes is the budget of
     this call (not of the run across resumes): reaching it saves, validates and returns with budget_stop True.
+    Under torchrun (or in a process group the caller made) it trains with DDP (distributed.py): rank 0 alone
+    takes the lock and writes; every rank returns once rank 0 has written its files.
     """
     out = Path(tc.out)
-    with folder_lock(out):
-        claim_run_folder(out, resume, overwrite)
-        return _train(tc, resume, log, data, val, callback)
+    with distributed.session(tc.device) as (ranks, device):
+        distributed.check_divisible(tc.batch_size, tc.render_objects, ranks.world)
+        with folder_lock(out) if ranks.main else contextlib.nullcontext():
+            if ranks.main:
+                claim_run_folder(out, resume, overwrite)
+            ranks.barrier()  # the others read the folder (--resume) only once rank 0 holds and has cleaned it
+            r = _train(tc, resume, log, data, val, callback, ranks, device)
+            ranks.barrier()
+            return r
 
 
-def _train(tc: TrainConfig, resume: bool, log, data, val, callback) -> dict:
-    """The body of `train`, run while holding the folder's lock."""
+def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, device=None) -> dict:
+    """The body of `train`, run while rank 0 holds the folder's lock."""
     from tqdm.auto import tqdm
 
+    from .devices import describe
     from .encoder import load_feature_pca, load_image_encoder
 
+    ranks, device = ranks or distributed.Ranks(), device or torch.device("cpu")
+    if not ranks.main:
+        log = _silent  # only rank 0 prints and writes
     torch.set_num_threads(tc.threads)
+    if ranks.enabled:
+        log(f"ddp: world size {ranks.world}, backend {ranks.backend}, device {describe(device)}; batch "
+            f"{tc.batch_size} = {tc.batch_size // ranks.world} per process")  # fmt: skip
+    else:
+        log(f"device: {describe(device)}")
+    check_backend(tc.splat_backend, device)
     out = Path(tc.out)
     out.mkdir(parents=True, exist_ok=True)
     last, best, log_path = out / "last.pt", out / "best.pt", out / "log.jsonl"
@@ -635,36 +676,42 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback) -> dict:
     if cfg.semantic_features and cfg.feature_dim != pca.out_dim:
         raise ValueError(f"model feature_dim {cfg.feature_dim} != the encoder PCA's {pca.out_dim} components")
     t_data = time.perf_counter()
-    if data is None:
-        data = TrainData(tc.data, "train", encoder, pca, cache=tc.cache)
-    if val is None and tc.val_samples > 0 and (Path(tc.data) / "val").is_dir():
-        val = TrainData(tc.data, "val", encoder, pca, cache=tc.cache)
+    if data is None:  # rank 0 writes the caches, the others then read them
+        data = ranks.rank0_first(lambda: TrainData(tc.data, "train", encoder, pca, cache=tc.cache))
+    if val is None and ranks.main and tc.val_samples > 0 and (Path(tc.data) / "val").is_dir():
+        val = TrainData(tc.data, "val", encoder, pca, cache=tc.cache)  # validation runs on rank 0 only
     log(f"data: {len(data)} training samples, {len(val) if val else 0} held-out ({time.perf_counter() - t_data:.1f} s)")
 
     torch.manual_seed(tc.seed)
-    model = LEGAU(cfg, image_encoder=encoder)
+    model = LEGAU(cfg, image_encoder=encoder).to(device)
     opt = make_optimizer(model, tc)
     start, elapsed, best_score = 0, 0.0, -1.0
     if resume:
         if not last.exists():
             raise MissingFile(f"--resume: no {last} to resume from; drop --resume to start a new run")
         model, blob = load_checkpoint(last, expect_config=cfg)
+        model = model.to(device)
         opt = make_optimizer(model, tc)
         if blob.get("optimizer") is None:
             raise BadFile(f"{last} has no optimiser state (an exported model?): cannot resume exactly")
-        opt.load_state_dict(blob["optimizer"])
+        opt.load_state_dict(blob["optimizer"])  # the state moves to the parameters' device
         start, elapsed, best_score = blob["step"], blob.get("elapsed_s", 0.0), blob.get("best_score", -1.0)
-        kept = [r for r in read_log(log_path) if r.get("step", 0) <= start]
-        with atomic_write(log_path, "w") as f:
-            f.write("".join(json.dumps(r) + "\n" for r in kept))
+        if ranks.main:
+            kept = [r for r in read_log(log_path) if r.get("step", 0) <= start]
+            with atomic_write(log_path, "w") as f:
+                f.write("".join(json.dumps(r) + "\n" for r in kept))
         log(f"resumed {last} at step {start}")
-    elif log_path.exists():
+    elif log_path.exists() and ranks.main:
         log_path.unlink()
+    # DDP's reducer waits for every trainable parameter's gradient; without rendered losses the Gaussian
+    # decoder gets none, so only then does DDP have to look for unused parameters (distributed.wrap)
+    net = distributed.wrap(model, ranks, device, find_unused_parameters=tc.render_objects == 0)
     log(f"model {tc.config}: {model.num_params() / 1e6:.3f} M trainable parameters; {tc.threads} thread(s)")
     model.train()
 
     def save(path, step):
-        save_checkpoint(path, model, step, tc, optimizer=opt, elapsed_s=elapsed, best_score=best_score)
+        if ranks.main:  # the bare model: its keys carry no DDP "module." prefix
+            save_checkpoint(path, model, step, tc, optimizer=opt, elapsed_s=elapsed, best_score=best_score)
 
     def run_val(step):
         nonlocal best_score
@@ -682,18 +729,21 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback) -> dict:
 
     step, interrupted, budget_stop, m, warned_at, ever_opaque = start, False, False, None, [], False
     session = 0.0  # training seconds of this call: what --max-minutes limits (elapsed also counts earlier calls)
-    bar = tqdm(total=tc.steps, initial=start, disable=not tc.progress, dynamic_ncols=True, file=sys.stdout)
+    bar = tqdm(total=tc.steps, initial=start, disable=not (tc.progress and ranks.main), dynamic_ncols=True,
+               file=sys.stdout)  # fmt: skip
     t_prev = time.perf_counter()
-    with _Interrupt():
+    # one process: SIGTERM raises KeyboardInterrupt at once; under DDP a signal only sets a flag that the ranks
+    # OR together after each step, so that all stop at the same step (distributed.StopSignals)
+    with distributed.StopSignals() if ranks.enabled else _Interrupt() as signals:
         try:
             while step < tc.steps:
-                res = train_step(model, opt, data, step, tc)
+                res = train_step(net, opt, data, step, tc)
                 step += 1
                 now = time.perf_counter()
                 elapsed += now - t_prev
                 session += now - t_prev
                 t_prev = now
-                if step % tc.log_every == 0 or step == tc.steps:
+                if (step % tc.log_every == 0 or step == tc.steps) and ranks.main:
                     _append_jsonl(log_path, {"kind": "train", "step": step, "elapsed_s": round(elapsed, 2), **res})
                     bar.set_postfix({k: f"{v:.3g}" for k, v in res.items() if k not in _NOT_SHOWN}, refresh=False)
                 bar.update(1)
@@ -706,10 +756,16 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback) -> dict:
                     msg = (f"warning: step {step}: a sample of the batch has no Gaussian with opacity >= 0.5: the field "
                            "is collapsing (check LossWeights.mask and the learning rate)")  # fmt: skip
                     log(msg)
-                    _append_jsonl(log_path, {"kind": "warning", "step": step, "message": msg})
+                    if ranks.main:
+                        _append_jsonl(log_path, {"kind": "warning", "step": step, "message": msg})
                 if callback is not None:
                     callback(step, res)
-                if tc.max_minutes and session > 60 * tc.max_minutes and step < tc.steps:
+                over_budget = bool(tc.max_minutes and session > 60 * tc.max_minutes and step < tc.steps)
+                if ranks.enabled:  # every rank takes the same decision at the same step
+                    signalled, over_budget = ranks.any(signals.requested, over_budget)
+                    if signalled:
+                        raise KeyboardInterrupt
+                if over_budget:
                     budget_stop = True  # not an interruption: save, validate and export as at the end
                     break
                 if step % tc.ckpt_every == 0:
@@ -727,7 +783,8 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback) -> dict:
     save(last, step)
     if not interrupted:
         m = run_val(step)
-    plot_training_curves(read_log(log_path), out / "curves.png")
+    if ranks.main:
+        plot_training_curves(read_log(log_path), out / "curves.png")
     what = "interrupted" if interrupted else "stopped at the time budget" if budget_stop else "done"
     log(f"{what}: step {step}, {elapsed:.0f} s of training; wrote {last}, {out / 'curves.png'}")
     return {"step": step, "elapsed_s": elapsed, "last": str(last), "interrupted": interrupted,
@@ -773,6 +830,9 @@ def _add_train_args(ap, d: TrainConfig, bench: bool = False):
     ap.add_argument("--paper-weights", action="store_true",
                     help="the paper's loss weights and plain sum (LossWeights.paper()) with one global clip")  # fmt: skip
     ap.add_argument("--weights", default="{}", help="JSON overrides of LossWeights, e.g. '{\"render_to_trunk\": 0.1}'")
+    add_device_arg(ap, d.device)
+    ap.add_argument("--splat-backend", default=d.splat_backend, choices=list(BACKENDS),
+                    help="torch (readable, any device) or gsplat (CUDA kernels, the [gsplat] extra; default %(default)s)")  # fmt: skip
 
 
 def _json_arg(text: str, flag: str, what: str) -> dict:
@@ -798,7 +858,8 @@ def _tc_from_args(a, **kw) -> TrainConfig:
     return TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
                        lr=a.lr, warmup=a.warmup, seed=a.seed, threads=a.threads, render_objects=a.render_objects,
                        render_views=a.render_views, model=overrides, weights=weights,
-                       clip_per_branch=not a.paper_weights, **kw)  # fmt: skip
+                       clip_per_branch=not a.paper_weights, device=a.device, splat_backend=a.splat_backend,
+                       **kw)  # fmt: skip
 
 
 def main(argv=None) -> int:
@@ -868,6 +929,8 @@ def grad_shares(model: LEGAU, data: TrainData, tc: TrainConfig, steps=range(5)) 
     for step in steps:
         idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
         b, feats, targets = data.batch(idx)
+        dev = module_device(model)
+        b, feats, targets = b.to(dev), feats.to(dev), targets.to(dev)
         terms = loss_terms(model, b, feats, targets, views, tc)
         pose = sum(factors[k] * v for k, v in terms.items() if k not in RENDERED_TERMS)
         render = [factors[k] * v for k, v in terms.items() if k in RENDERED_TERMS]
@@ -916,10 +979,13 @@ def bench_main(argv=None) -> int:
                     help="print each term's share of the loss and of the trunk's gradient norm (over --repeats batches)")  # fmt: skip
     ap.add_argument("--checkpoint", default=None, help="start from this model's weights (e.g. the shipped one)")
     a = ap.parse_args(argv)
+    from .devices import describe, peak_memory_bytes, reset_peak_memory, resolve_device, timer
     from .encoder import load_feature_pca, load_image_encoder
 
     check_int(a.repeats, "--repeats", 1)
     tc = _tc_from_args(a, out="/dev/null", progress=False)
+    device = resolve_device(tc.device)
+    check_backend(tc.splat_backend, device)
     torch.set_num_threads(tc.threads)
     encoder, pca = load_image_encoder(tc.encoder), load_feature_pca(tc.encoder)
     data = TrainData(tc.data, "train", encoder, pca, cache=False)
@@ -928,26 +994,35 @@ def bench_main(argv=None) -> int:
         model = load_checkpoint(a.checkpoint)[0].train()
     else:
         model = LEGAU(tc.model_config(feature_dim=pca.out_dim), image_encoder=encoder).train()
+    model = model.to(device)
     opt = make_optimizer(model, tc)
     what = "the paper's loss weights, one global clip" if a.paper_weights else "the training loss balance"
     print(f"bench-train: preset {tc.config}, batch {tc.batch_size}, {tc.render_objects} samples x "
           f"{tc.render_views} views splatted at {data.targets.shape[-1]} px, K = {model.cfg.n_gaussians} Gaussians, "
           f"{model.num_params() / 1e6:.3f} M parameters, torch threads {tc.threads}, "
           f"load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores; {what}"
-          + (f"; weights of {a.checkpoint}" if a.checkpoint else "; fresh initialisation"))  # fmt: skip
+          + (f"; weights of {a.checkpoint}" if a.checkpoint else "; fresh initialisation")
+          + f"; device {describe(device)}, splat backend {tc.splat_backend}")  # fmt: skip
     if a.grad_shares:
         print(format_grad_shares(grad_shares(model, data, tc, range(a.repeats))))
         return 0
     totals, phases = [], []
     for i in range(a.repeats + 2):
         t = {}
-        t0 = time.perf_counter()
+        if i == 2:
+            reset_peak_memory(device)  # the peak of the timed steps (the warm-up's allocations are cached)
+        t0 = timer(device)
         train_step(model, opt, data, i, tc, timings=t)
         if i >= 2:
-            totals.append(time.perf_counter() - t0)
+            totals.append(timer(device) - t0)
             phases.append(t)
     med = float(np.median(totals))
     print(f"whole step: median {med:.3f} s (min {min(totals):.3f}, max {max(totals):.3f}) over {a.repeats} steps")
+    peak = peak_memory_bytes(device)
+    if peak is not None:
+        print(f"peak GPU memory: {peak / 2**30:.2f} GiB (torch.cuda.max_memory_allocated over the timed steps)")
+        print("(phases not shown: CUDA runs asynchronously, so per-phase wall times would not add up)")
+        return 0
     for k in ("data", "forward", "render", "backward", "optimizer"):
         v = float(np.median([p[k] for p in phases]))
         print(f"  {k:<10} {v:.3f} s  ({100 * v / med:.0f} %)")

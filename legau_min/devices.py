@@ -1,0 +1,106 @@
+"""Which device a command runs on: `--device auto|cpu|cuda`, and the few helpers that care about it.
+
+Everything else in legau_min follows its tensors: the model is moved with `.to(device)`, the trainer moves each
+batch to the model's device, and the losses and the splatter create their tensors where their inputs are.
+Checkpoints are always read to the CPU first (files.read_tagged loads with map_location="cpu") and then moved,
+so a model trained on a GPU evaluates on a CPU and the reverse, and the file never names a device.
+
+Under torchrun each process has its own GPU: `cuda` means `cuda:LOCAL_RANK` (distributed.py sets it).
+"""
+
+from __future__ import annotations
+
+import os
+import time
+
+import torch
+
+from .errors import BadInput
+
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def cuda_available() -> bool:
+    """torch.cuda.is_available(), as one function the tests can replace."""
+    return torch.cuda.is_available()
+
+
+def resolve_device(name: str = "auto") -> torch.device:
+    """`auto` | `cpu` | `cuda` (or `cuda:N`) -> a torch.device; `auto` is CUDA when available.
+
+    Under torchrun a plain `cuda` is this process's GPU, cuda:LOCAL_RANK. A clear error (BadInput) when CUDA is
+    asked for and there is none: a CPU-only torch build (`+cpu` in its version) or no visible GPU.
+    """
+    name = str(name).strip().lower()
+    base = name.split(":")[0]
+    if base not in DEVICES or (base != "cuda" and ":" in name):
+        raise BadInput(f"--device must be one of {', '.join(DEVICES)} (or cuda:N), got {name!r}")
+    if base == "auto":
+        base = "cuda" if cuda_available() else "cpu"
+    if base == "cpu":
+        return torch.device("cpu")
+    if not cuda_available():
+        why = (
+            f"this torch ({torch.__version__}) is a CPU-only build; install a CUDA build (README, "
+            "'Training at the paper's scale')"
+            if torch.version.cuda is None
+            else "no GPU is visible (check nvidia-smi and CUDA_VISIBLE_DEVICES)"
+        )
+        raise BadInput(f"--device {name}: CUDA is not available: {why}; or use --device cpu")
+    if ":" in name:
+        index = int(name.split(":")[1]) if name.split(":")[1].isdigit() else -1
+    else:
+        index = int(os.environ.get("LOCAL_RANK", "0"))
+    if not 0 <= index < torch.cuda.device_count():
+        raise BadInput(f"--device {name}: no GPU {index}; this machine has {torch.cuda.device_count()}")
+    return torch.device("cuda", index)
+
+
+def add_device_arg(ap, default: str = "auto") -> None:
+    """The `--device` option, the same on every command that runs the model."""
+    ap.add_argument(
+        "--device",
+        default=default,
+        help="auto (CUDA when available), cpu or cuda (under torchrun: this process's GPU); default %(default)s",
+    )
+
+
+def describe(device: torch.device) -> str:
+    """`cpu` or `cuda:0 (NVIDIA H100 80GB HBM3)`: what the first log line says."""
+    if device.type == "cuda":
+        return f"{device} ({torch.cuda.get_device_name(device)})"
+    return str(device)
+
+
+def synchronize(device: torch.device) -> None:
+    """Wait for the device's queued work (CUDA runs asynchronously: a timer must not stop before the kernels)."""
+    if device.type == "cuda":
+        torch.cuda.synchronize(device)
+
+
+def timer(device: torch.device) -> float:
+    """time.perf_counter() after the device's queued work is done."""
+    synchronize(device)
+    return time.perf_counter()
+
+
+def reset_peak_memory(device: torch.device) -> None:
+    """Start counting the peak GPU memory anew (nothing on a CPU)."""
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats(device)
+
+
+def peak_memory_bytes(device: torch.device) -> int | None:
+    """The most GPU memory torch's allocator held since the last reset, in bytes (None on a CPU)."""
+    if device.type == "cuda":
+        return int(torch.cuda.max_memory_allocated(device))
+    return None
+
+
+def module_device(module: torch.nn.Module) -> torch.device:
+    """The device of a module's first parameter (or buffer); CPU for a module without either."""
+    for t in module.parameters():
+        return t.device
+    for t in module.buffers():
+        return t.device
+    return torch.device("cpu")
