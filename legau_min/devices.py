@@ -104,3 +104,28 @@ def module_device(module: torch.nn.Module) -> torch.device:
     for t in module.buffers():
         return t.device
     return torch.device("cpu")
+
+
+def batch_to(batch, device: torch.device):
+    """A batch (data.Batch, or any object whose attributes are tensors, e.g. a SimpleNamespace) on `device`.
+
+    Returns the batch itself when it is there already (the CPU path copies nothing).
+    """
+    tensors = [v for v in vars(batch).values() if isinstance(v, torch.Tensor)]
+    if all(t.device == device for t in tensors):
+        return batch
+    if hasattr(batch, "to"):
+        return batch.to(device)
+    moved = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in vars(batch).items()}
+    return type(batch)(**moved)
+
+
+def outputs_to_cpu(out):
+    """A model output (a dataclass of tensors, e.g. model.LEGAUOutput) with every tensor on the CPU, for numpy."""
+    import dataclasses
+
+    moved = {
+        f.name: (v.detach().cpu() if isinstance(v := getattr(out, f.name), torch.Tensor) else v)
+        for f in dataclasses.fields(out)
+    }
+    return dataclasses.replace(out, **moved)

@@ -36,6 +36,7 @@ import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES
+from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
 from .errors import ArgumentParser, BadInput, MissingFile, check_int
 from .files import atomic_write
 from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
@@ -141,7 +142,9 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
 
     if pose_from not in ("head", "nocs"):
         raise ValueError(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
-    out = model(b, image_features=image_features)
+    dev = module_device(model)  # the model may sit on a GPU: the batch goes there, the numbers come back
+    feats = None if image_features is None else image_features.to(dev)
+    out = outputs_to_cpu(model(batch_to(b, dev), image_features=feats))
     res = {"nocs": out.nocs.numpy(), "R": out.rotation.numpy(), "t": out.translation.numpy(),
            "size": out.size.numpy()}  # fmt: skip
     if pose_from == "nocs":
@@ -475,6 +478,7 @@ def main(argv=None) -> int:
                     help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip
     ap.add_argument("--batch-size", type=int, default=32, help="samples per forward pass (default %(default)s)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    add_device_arg(ap)
     ap.add_argument("--seed", type=int, default=0, help="RANSAC seed (nocs) and mesh poses (--meshes)")
     ap.add_argument(
         "--meshes", default=None, help="folder of your mesh files (obj, ply, stl, glb, ...) instead of --split"
@@ -502,6 +506,7 @@ def main(argv=None) -> int:
     check_int(a.threads, "--threads", 1)
     check_int(a.samples, "--samples", 1)
     torch.set_num_threads(a.threads)
+    device = resolve_device(a.device)
     ds = None
     if a.nocs_dir:
         from .nocs_format import _four_floats, evaluate_nocs_dir, find_frames
@@ -509,6 +514,7 @@ def main(argv=None) -> int:
         find_frames(a.nocs_dir)  # before the checkpoint: a wrong folder fails fast
         K = _four_floats(a.intrinsics, "--intrinsics") if a.intrinsics else None
         model, blob = load_checkpoint(a.checkpoint)
+        model = model.to(device)
         res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed)
         m = res.pop("meta")
         where = (
@@ -537,6 +543,7 @@ def main(argv=None) -> int:
         if not paths:
             raise MissingFile(f"no mesh files ({', '.join(sorted(MESH_EXTENSIONS))}) in {a.meshes}")
     model, blob = load_checkpoint(a.checkpoint)
+    model = model.to(device)  # read to the CPU (whatever device wrote it), then moved
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset
     print(f"medoid shapes of training seeds 0-{MEDOID_SEEDS - 1}: {time.perf_counter() - t0:.1f} s")

@@ -24,6 +24,15 @@ from types import SimpleNamespace
 
 import torch
 
+from .devices import (
+    add_device_arg,
+    batch_to,
+    describe,
+    peak_memory_bytes,
+    reset_peak_memory,
+    resolve_device,
+    synchronize,
+)
 from .errors import ArgumentParser
 from .files import atomic_write
 from .model import LEGAU, Config
@@ -134,12 +143,18 @@ def op_profile(model: LEGAU, batch, top: int = 10) -> list[tuple[str, float]]:
     return [(e.key, e.self_cpu_time_total / 1000) for e in rows]
 
 
-def bench_preset(preset: str, batch_size: int, steps: int, image_encoder, profile_ops: bool) -> dict:
+def bench_preset(preset: str, batch_size: int, steps: int, image_encoder, profile_ops: bool,
+                 device: torch.device | None = None) -> dict:  # fmt: skip
+    """The figures of one preset. On CUDA the timed calls end with a synchronize (kernels run asynchronously),
+    the peak GPU memory is reported, and the per-component and operator profiles (host-side timers) are skipped."""
+    device = device or torch.device("cpu")
     cfg = getattr(Config, preset)(image_encoder=image_encoder, mean_sizes=[[0.1, 0.1, 0.1]] * 6)
     torch.manual_seed(0)
-    model = LEGAU(cfg)
-    batch = synthetic_batch(cfg, batch_size)
-    r = dict(preset=preset, batch=batch_size, threads=torch.get_num_threads())
+    model = LEGAU(cfg).to(device)
+    batch = batch_to(synthetic_batch(cfg, batch_size), device)
+    r = dict(preset=preset, batch=batch_size, threads=torch.get_num_threads(), device=str(device))
+    if device.type == "cuda":
+        return _bench_cuda(r, model, batch, steps, device)
     r.update(params=model.num_params(), frozen_params=model.num_params(trainable=False))
     r["param_bytes"] = sum(p.numel() * p.element_size() for p in model.parameters())
     model.eval()
@@ -162,12 +177,38 @@ def bench_preset(preset: str, batch_size: int, steps: int, image_encoder, profil
     return r
 
 
+def _bench_cuda(r: dict, model: LEGAU, batch, steps: int, device: torch.device) -> dict:
+    """bench_preset on a GPU: parameters, synchronised forward and forward+backward times, peak GPU memory."""
+    r.update(params=model.num_params(), frozen_params=model.num_params(trainable=False))
+    r["param_bytes"] = sum(p.numel() * p.element_size() for p in model.parameters())
+
+    def synced(fn):
+        return lambda: (fn(), synchronize(device))
+
+    model.eval()
+    with torch.no_grad():
+        r["fwd_wall_s"], r["fwd_cpu_s"] = time_steps(synced(lambda: model(batch)), steps)
+    model.train()
+
+    def train_step():
+        step_loss(model(batch)).backward()
+        model.zero_grad(set_to_none=True)
+
+    reset_peak_memory(device)
+    r["fwd_bwd_wall_s"], r["fwd_bwd_cpu_s"] = time_steps(synced(train_step), steps)
+    r["peak_gpu_bytes"] = peak_memory_bytes(device)
+    return r
+
+
 def print_report(r: dict) -> None:
     mb = lambda b: f"{b / 2**20:.1f} MB"
     print(f"\n== {r['preset']}: batch {r['batch']}, {r['threads']} torch thread(s) ==")
     print(f"parameters: {r['params']:,} trainable, {r['frozen_params']:,} frozen (image encoder)")
     print(f"forward (no_grad):   {1000 * r['fwd_wall_s']:8.1f} ms wall  {1000 * r['fwd_cpu_s']:8.1f} ms CPU")
     print(f"forward + backward:  {1000 * r['fwd_bwd_wall_s']:8.1f} ms wall  {1000 * r['fwd_bwd_cpu_s']:8.1f} ms CPU")
+    if "peak_gpu_bytes" in r:  # a CUDA run: no host-side profiles
+        print(f"memory: peak GPU {mb(r['peak_gpu_bytes'])} (forward + backward), parameters {mb(r['param_bytes'])}")
+        return
     print(
         f"memory: saved for backward {mb(r['saved_for_backward_bytes'])}, parameters {mb(r['param_bytes'])}, ", end=""
     )
@@ -192,7 +233,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--image-encoder", default=None, help="encoder weights (default: the shipped file, else random)")
     ap.add_argument("--no-ops", action="store_true", help="skip the torch.profiler operator table")
     ap.add_argument("--json", default=None, help="also write the figures to this JSON file")
+    add_device_arg(ap)
     args = ap.parse_args(argv)
+    device = resolve_device(args.device)
     torch.set_num_threads(args.threads)
     enc = args.image_encoder
     if enc is None:
@@ -202,13 +245,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"note: {ENCODER_PATH} not found; timing a randomly initialised encoder (same architecture)")
             enc = "random"
     load = os.getloadavg()[0]
-    print(f"torch {torch.__version__}, {args.threads} thread(s), load average (1 min) {load:.2f} before the runs")
+    print(f"torch {torch.__version__}, {args.threads} thread(s), load average (1 min) {load:.2f} before the runs; "
+          f"device {describe(device)}")  # fmt: skip
     results = []
     for preset in args.presets.split(","):
         if preset not in DEFAULT_BATCH:
             ap.error(f"unknown preset {preset!r}; choose from {', '.join(DEFAULT_BATCH)}")
         bs = args.batch or DEFAULT_BATCH[preset]
-        r = bench_preset(preset, bs, args.steps, enc, not args.no_ops)
+        r = bench_preset(preset, bs, args.steps, enc, not args.no_ops, device)
         print_report(r)
         results.append(r)
     print(f"\nload average (1 min) {os.getloadavg()[0]:.2f} after the runs")

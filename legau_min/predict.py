@@ -30,6 +30,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
 from .errors import ArgumentParser, BadInput, MissingFile
 from .files import atomic_write
 
@@ -189,7 +190,7 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     f32 = lambda a: torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]  # noqa: E731
     batch = SimpleNamespace(rgb=f32(rgb).permute(0, 3, 1, 2).contiguous(), points=f32(pts), uv=f32(uv),
                             category_id=torch.tensor([cid]), text_emb=f32(category_text_embeddings()[cid]))  # fmt: skip
-    out = model(batch)
+    out = outputs_to_cpu(model(batch_to(batch, module_device(model))))  # the model may sit on a GPU
     nocs = out.nocs[0].double().numpy()
     if pose_from == "head":
         R, t, size = (x[0].double().numpy() for x in (out.rotation, out.translation, out.size))
@@ -553,8 +554,13 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
+    add_device_arg(ap)
     a = ap.parse_args(argv)
     torch.set_num_threads(1)
+    device = resolve_device(a.device)
+    # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it
+    # after checking the inputs, so a wrong input is reported before a slow load
+    model = a.checkpoint if device.type == "cpu" else load_model(a.checkpoint).to(device)
     truth, frame = None, None
     if a.rgb:
         missing = [f"--{k}" for k in ("depth", "mask", "intrinsics", "category") if getattr(a, k) is None]
@@ -562,7 +568,7 @@ def main(argv=None) -> int:
             raise BadInput(f"--rgb (a full frame) needs {', '.join(missing)} too")
         rgb, depth, mask = (read_image(getattr(a, k), f"--{k}") for k in ("rgb", "depth", "mask"))
         K = parse_intrinsics(a.intrinsics)
-        p = predict_frame(a.checkpoint, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
+        p = predict_frame(model, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
                           instance=a.instance, pose_from=a.pose_from, seed=a.seed)  # fmt: skip
         category, frame = a.category, (rgb, opencv_to_ours(K))
     else:
@@ -592,7 +598,7 @@ def main(argv=None) -> int:
             if a.category is not None and a.category != category:
                 raise BadInput(f"sample {a.index} is a {category}, not a {a.category}")
             truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"]}
-        p = predict(a.checkpoint, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
+        p = predict(model, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed)
     np.set_printoptions(precision=4, suppress=True)
     print(f"{category}: pose from {p.pose_from}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
     print(f"  R =\n{p.R}\n  t (m) = {p.t}\n  size (m) = {p.size}")
