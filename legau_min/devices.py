@@ -97,12 +97,14 @@ def peak_memory_bytes(device: torch.device) -> int | None:
     return None
 
 
-def module_device(module: torch.nn.Module) -> torch.device:
-    """The device of a module's first parameter (or buffer); CPU for a module without either."""
-    for t in module.parameters():
-        return t.device
-    for t in module.buffers():
-        return t.device
+def module_device(module) -> torch.device:
+    """The device of a module's first parameter (or buffer); CPU for a module without either, or for a
+    stand-in that is not an nn.Module (the tests' oracles)."""
+    if isinstance(module, torch.nn.Module):
+        for t in module.parameters():
+            return t.device
+        for t in module.buffers():
+            return t.device
     return torch.device("cpu")
 
 
@@ -121,11 +123,12 @@ def batch_to(batch, device: torch.device):
 
 
 def outputs_to_cpu(out):
-    """A model output (a dataclass of tensors, e.g. model.LEGAUOutput) with every tensor on the CPU, for numpy."""
+    """A model output (model.LEGAUOutput, or any object whose attributes are tensors) with every tensor on the CPU,
+    for numpy. An output that is there already is returned as it is."""
     import dataclasses
 
-    moved = {
-        f.name: (v.detach().cpu() if isinstance(v := getattr(out, f.name), torch.Tensor) else v)
-        for f in dataclasses.fields(out)
-    }
-    return dataclasses.replace(out, **moved)
+    items = vars(out)
+    if all(v.device.type == "cpu" for v in items.values() if isinstance(v, torch.Tensor)):
+        return out
+    moved = {k: (v.detach().cpu() if isinstance(v, torch.Tensor) else v) for k, v in items.items()}
+    return dataclasses.replace(out, **moved) if dataclasses.is_dataclass(out) else type(out)(**moved)

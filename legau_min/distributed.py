@@ -277,8 +277,9 @@ class StopSignals:
     """`with StopSignals() as s:` SIGTERM and Ctrl-C (SIGINT) set s.requested instead of stopping the process.
 
     Under DDP a rank that left mid-step would leave the others waiting in the next collective; with the flag,
-    every rank finishes its step, the flags are OR-ed (`Ranks.any`), and all stop at the same step. A second
-    signal raises KeyboardInterrupt at once (a stuck run can still be stopped).
+    every rank finishes its step, the flags are OR-ed (`Ranks.any`), and all stop at the same step. Later signals
+    only keep the flag: Ctrl-C reaches torchrun and its workers together, and torchrun then sends the workers
+    SIGTERM (and SIGKILL after its grace period, so a stuck run still ends).
     """
 
     SIGNALS = (signal.SIGTERM, signal.SIGINT)
@@ -293,8 +294,6 @@ class StopSignals:
         return self
 
     def _handle(self, signum, frame):
-        if self.requested:
-            raise KeyboardInterrupt
         self.requested = True
 
     def __exit__(self, *exc):

@@ -105,7 +105,7 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
     (B, V, 3, 3)). Renders about `chunk_images` views per rasterizer call, so memory stays small. Returns
     {FIELD_KEYS: (B,) float64}: each the mean over views (psnr over the views with a non-empty mask).
     """
-    from .splat import rasterize
+    from .splat_gsplat import rasterize_torch as rasterize  # splat.rasterize on out's device (a GPU too)
 
     B, V, _, h, w = b.sup_rgb.shape
     per_view = {k: [] for k in FIELD_KEYS}
@@ -122,7 +122,7 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
         per_view["silhouette_iou"].append(silhouette_iou(r.alpha.reshape(S, V, h, w), mask[:, :, 0]))
         per_view["psnr_masked"].append(masked_psnr(rgb, true, mask))
         per_view["psnr_flat_oracle"].append(masked_psnr(flat_colour_views(true, mask), true, mask))
-    return {k: _nanmean(torch.cat(v), 1).numpy() for k, v in per_view.items()}
+    return {k: _nanmean(torch.cat(v), 1).cpu().numpy() for k, v in per_view.items()}
 
 
 # --- inference --------------------------------------------------------------------------------------------
@@ -144,7 +144,9 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
         raise ValueError(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
     dev = module_device(model)  # the model may sit on a GPU: the batch goes there, the numbers come back
     feats = None if image_features is None else image_features.to(dev)
-    out = outputs_to_cpu(model(batch_to(b, dev), image_features=feats))
+    b_dev = batch_to(b, dev)
+    out_dev = model(b_dev, image_features=feats)
+    out = outputs_to_cpu(out_dev)
     res = {"nocs": out.nocs.numpy(), "R": out.rotation.numpy(), "t": out.translation.numpy(),
            "size": out.size.numpy()}  # fmt: skip
     if pose_from == "nocs":
@@ -165,7 +167,7 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
                 keep = torch.zeros_like(keep).index_fill_(0, o.topk(min(MIN_GAUSSIANS, len(o))).indices, True)
             res["surface"].append(out.means[i][keep].numpy())
         if field:
-            res.update(field_view_metrics(out, b))
+            res.update(field_view_metrics(out_dev, b_dev))  # rendered where the model runs
     return res
 
 

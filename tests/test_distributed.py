@@ -41,7 +41,7 @@ torch.set_num_threads(1)
 STEP_ATOL = 2e-6  # one SGD step: parameter change of 2 ranks x 8 samples vs 1 x 16 (lr 0.05, changes ~1e-2)
 CURVE_RTOL = 1e-4  # every logged loss term of a 20-step run, relative
 WEIGHT_ATOL = 1e-4  # the final weights of 20-step runs (lr 1e-3 Adam steps of about 1e-3 each)
-TIMEOUT_S = 120  # a spawned group that takes longer is killed and the test fails (it takes ~10 s)
+TIMEOUT_S = 600  # a hang guard: a spawned group that takes longer is killed and the test fails (~10-20 s each)
 
 
 # --- helpers ----------------------------------------------------------------------------------------------
@@ -123,8 +123,8 @@ def _step_rank(rank, root, tc, out_dir):
 
 
 def _train_rank(rank, root, tmp):
-    """On every rank: a 20-step run; a run that rank 1 alone stops with SIGTERM after step 7; and the resumption
-    to step 20 of a run that one process stopped at step 10."""
+    """On every rank: a 20-step run; a run that rank 1 alone stops with SIGTERM after step 7; the resumption to
+    step 20 of a run that one process stopped at step 10; and a run whose time budget (6 ms) ends in step 1."""
 
     def sigterm_rank1_at_7(step, res):
         if rank == 1 and step == 7:
@@ -134,6 +134,8 @@ def _train_rank(rank, root, tmp):
     train(run_tc(root, f"{tmp}/ddp"), log=quiet)
     train(run_tc(root, f"{tmp}/stop2"), log=quiet, callback=sigterm_rank1_at_7)
     train(run_tc(root, f"{tmp}/stop1"), resume=True, log=quiet)
+    r = train(run_tc(root, f"{tmp}/budget", max_minutes=1e-4), log=quiet)
+    assert r["budget_stop"] and r["step"] == 1, r
 
 
 # --- tests ------------------------------------------------------------------------------------------------
@@ -194,6 +196,10 @@ def test_two_rank_run_matches_one_process_and_resumes_at_other_world_sizes(root,
                                atol=WEIGHT_ATOL)  # fmt: skip
     steps = [r["step"] for r in read_log(tmp_path / "stop1" / "log.jsonl") if r["kind"] == "train"]
     assert steps == list(range(1, 21))
+
+    # the time budget: both ranks stopped after the same step, and rank 0 saved it
+    assert read_checkpoint(tmp_path / "budget" / "last.pt")["step"] == 1
+    assert not any((tmp_path / d / "train.lock").exists() for d in ("ddp", "stop1", "stop2", "budget"))
 
 
 # --- single-process pieces --------------------------------------------------------------------------------
