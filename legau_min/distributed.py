@@ -129,14 +129,16 @@ def session(device_name: str = "auto"):
 # --- the model -----------------------------------------------------------------------------------------
 
 
-def wrap(model: torch.nn.Module, ranks: Ranks, device: torch.device, find_unused_parameters: bool = False):
+def wrap(model: torch.nn.Module, ranks: Ranks, device: torch.device, static_graph: bool = False):
     """The model DDP trains (the model itself in one process).
 
-    broadcast_buffers=False: the model's buffers (grid centres, mean sizes, interpolation weights) are constants,
-    identical on every rank; there is no BatchNorm to keep in step. find_unused_parameters: only when some
-    trainable parameters get no gradient in a step (train.py: no rendered losses, so the Gaussian decoder is
-    unused); DDP's reducer otherwise waits for their gradients forever. It costs a graph walk per step, so it is
-    off when every parameter is used.
+    The buffers are not synchronised in the forward pass: they are constants (grid centres, mean sizes,
+    interpolation weights), identical on every rank; there is no BatchNorm to keep in step.
+    static_graph: when some trainable parameters never get a gradient (train.py: no rendered losses, so the
+    Gaussian decoder's outputs are computed but no loss uses them). DDP's reducer would wait for those gradients
+    and fail at the next step; find_unused_parameters does not help here, because it only skips parameters the
+    forward outputs do not reach, and the Gaussians are among the outputs. A static graph (the same parameters
+    used at every step, true of a fixed config) lets DDP learn the unused set at the first step.
     """
     if not ranks.enabled:
         return model
@@ -146,7 +148,7 @@ def wrap(model: torch.nn.Module, ranks: Ranks, device: torch.device, find_unused
     no_sync = (
         "forward_sync_buffers" if "forward_sync_buffers" in inspect.signature(ddp).parameters else "broadcast_buffers"
     )
-    return ddp(model, device_ids=ids, find_unused_parameters=find_unused_parameters, **{no_sync: False})
+    return ddp(model, device_ids=ids, static_graph=static_graph, **{no_sync: False})
 
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:

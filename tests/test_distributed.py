@@ -124,7 +124,8 @@ def _step_rank(rank, root, tc, out_dir):
 
 def _train_rank(rank, root, tmp):
     """On every rank: a 20-step run; a run that rank 1 alone stops with SIGTERM after step 7; the resumption to
-    step 20 of a run that one process stopped at step 10; and a run whose time budget (6 ms) ends in step 1."""
+    step 20 of a run that one process stopped at step 10; a run whose time budget (6 ms) ends in step 1; and 3
+    steps without rendered losses (the Gaussian decoder then gets no gradient: DDP's static graph)."""
 
     def sigterm_rank1_at_7(step, res):
         if rank == 1 and step == 7:
@@ -136,6 +137,7 @@ def _train_rank(rank, root, tmp):
     train(run_tc(root, f"{tmp}/stop1"), resume=True, log=quiet)
     r = train(run_tc(root, f"{tmp}/budget", max_minutes=1e-4), log=quiet)
     assert r["budget_stop"] and r["step"] == 1, r
+    train(run_tc(root, f"{tmp}/norender", render_objects=0, steps=3), log=quiet)
 
 
 # --- tests ------------------------------------------------------------------------------------------------
@@ -164,8 +166,9 @@ def test_two_rank_run_matches_one_process_and_resumes_at_other_world_sizes(root,
         if step == 10:
             raise KeyboardInterrupt
 
-    # the reference: 20 steps in one process; and a one-process run interrupted at step 10
+    # the references: 20 steps in one process, and 3 without rendered losses; a one-process run interrupted at 10
     train(run_tc(root, tmp_path / "single"), log=quiet)
+    train(run_tc(root, tmp_path / "norender1", render_objects=0, steps=3), log=quiet)
     ref_log = [r for r in read_log(tmp_path / "single" / "log.jsonl") if r["kind"] == "train"]
     ref_w = flat_params(load_checkpoint(tmp_path / "single" / "last.pt")[0])
     train(run_tc(root, tmp_path / "stop1"), log=quiet, callback=stop_at_10)
@@ -200,6 +203,10 @@ def test_two_rank_run_matches_one_process_and_resumes_at_other_world_sizes(root,
     # the time budget: both ranks stopped after the same step, and rank 0 saved it
     assert read_checkpoint(tmp_path / "budget" / "last.pt")["step"] == 1
     assert not any((tmp_path / d / "train.lock").exists() for d in ("ddp", "stop1", "stop2", "budget"))
+
+    # no rendered losses: the same 3 steps as one process
+    for a, b in zip(*(read_log(tmp_path / d / "log.jsonl") for d in ("norender", "norender1")), strict=True):
+        assert a["total"] == pytest.approx(b["total"], rel=CURVE_RTOL) and "depth" not in a
 
 
 # --- single-process pieces --------------------------------------------------------------------------------
