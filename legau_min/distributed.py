@@ -129,26 +129,30 @@ def session(device_name: str = "auto"):
 # --- the model -----------------------------------------------------------------------------------------
 
 
-def wrap(model: torch.nn.Module, ranks: Ranks, device: torch.device, static_graph: bool = False):
+def wrap(model: torch.nn.Module, ranks: Ranks, device: torch.device, unused: tuple = ()):
     """The model DDP trains (the model itself in one process).
 
     The buffers are not synchronised in the forward pass: they are constants (grid centres, mean sizes,
     interpolation weights), identical on every rank; there is no BatchNorm to keep in step.
-    static_graph: when some trainable parameters never get a gradient (train.py: no rendered losses, so the
-    Gaussian decoder's outputs are computed but no loss uses them). DDP's reducer would wait for those gradients
-    and fail at the next step; find_unused_parameters does not help here, because it only skips parameters the
-    forward outputs do not reach, and the Gaussians are among the outputs. A static graph (the same parameters
-    used at every step, true of a fixed config) lets DDP learn the unused set at the first step.
+    unused: names of top-level modules that no loss reaches (train.py: the Gaussian decoder when nothing is
+    rendered). Their parameters get no gradient, for which DDP's reducer would wait and fail at the next step;
+    find_unused_parameters does not help (it only skips what the forward outputs do not reach, and the Gaussians
+    are outputs), and a static graph gave other gradients than one process. So they are frozen here
+    (requires_grad False, which DDP skips): exactly what one process does with them, since AdamW skips a
+    parameter whose gradient is None.
     """
     if not ranks.enabled:
         return model
+    for name, module in model.named_children():
+        if name in unused:
+            module.requires_grad_(False)
     ddp = torch.nn.parallel.DistributedDataParallel
     ids = [device.index] if device.type == "cuda" else None
     # torch >= 2.13 names the option forward_sync_buffers (broadcast_buffers warns there)
     no_sync = (
         "forward_sync_buffers" if "forward_sync_buffers" in inspect.signature(ddp).parameters else "broadcast_buffers"
     )
-    return ddp(model, device_ids=ids, static_graph=static_graph, **{no_sync: False})
+    return ddp(model, device_ids=ids, **{no_sync: False})
 
 
 def unwrap(model: torch.nn.Module) -> torch.nn.Module:

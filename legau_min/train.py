@@ -704,8 +704,8 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, 
     elif log_path.exists() and ranks.main:
         log_path.unlink()
     # DDP's reducer waits for every trainable parameter's gradient; without rendered losses the Gaussian
-    # decoder gets none, and a static graph tells DDP to learn that set once (distributed.wrap)
-    net = distributed.wrap(model, ranks, device, static_graph=tc.render_objects == 0)
+    # decoder gets none, so under DDP it is frozen (distributed.wrap), as one process leaves it
+    net = distributed.wrap(model, ranks, device, unused=FIELD_MODULES if tc.render_objects == 0 else ())
     log(f"model {tc.config}: {model.num_params() / 1e6:.3f} M trainable parameters; {tc.threads} thread(s)")
     model.train()
 
