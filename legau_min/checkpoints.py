@@ -14,6 +14,7 @@ from pathlib import Path
 
 import torch
 
+from .distributed import strip_module_prefix
 from .encoder import ConvEncoder, EncoderConfig, freeze
 from .errors import BadFile, BadInput
 from .files import atomic_write, read_tagged
@@ -100,7 +101,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
         enc = freeze(ConvEncoder(config_from_dict(EncoderConfig, blob["encoder_config"], "encoder config", path)))
     model = LEGAU(cfg, image_encoder=enc)
     try:
-        model.load_state_dict(blob["state_dict"])
+        model.load_state_dict(strip_module_prefix(blob["state_dict"]))  # a DDP-saved file too
     except RuntimeError as e:
         raise BadFile(
             f"{path}: its weights do not fit the model its config describes (written by another version of "

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES
+from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
 from .errors import ArgumentParser, BadInput, check_int
 from .files import atomic_write
 from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
@@ -105,7 +106,7 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
     (B, V, 3, 3)). Renders about `chunk_images` views per rasterizer call, so memory stays small. Returns
     {FIELD_KEYS: (B,) float64}: each the mean over views (psnr over the views with a non-empty mask).
     """
-    from .splat import rasterize
+    from .splat_gsplat import rasterize_torch as rasterize  # splat.rasterize on out's device (a GPU too)
 
     B, V, _, h, w = b.sup_rgb.shape
     per_view = {k: [] for k in FIELD_KEYS}
@@ -122,7 +123,7 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
         per_view["silhouette_iou"].append(silhouette_iou(r.alpha.reshape(S, V, h, w), mask[:, :, 0]))
         per_view["psnr_masked"].append(masked_psnr(rgb, true, mask))
         per_view["psnr_flat_oracle"].append(masked_psnr(flat_colour_views(true, mask), true, mask))
-    return {k: _nanmean(torch.cat(v), 1).numpy() for k, v in per_view.items()}
+    return {k: _nanmean(torch.cat(v), 1).cpu().numpy() for k, v in per_view.items()}
 
 
 # --- inference --------------------------------------------------------------------------------------------
@@ -144,7 +145,11 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
 
     if pose_from not in ("head", "nocs"):
         raise ValueError(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
-    out = model(b, image_features=image_features)
+    dev = module_device(model)  # the model may sit on a GPU: the batch goes there, the numbers come back
+    feats = None if image_features is None else image_features.to(dev)
+    b_dev = batch_to(b, dev)
+    out_dev = model(b_dev, image_features=feats)
+    out = outputs_to_cpu(out_dev)
     res = {"nocs": out.nocs.numpy(), "R": out.rotation.numpy(), "t": out.translation.numpy(),
            "size": out.size.numpy()}  # fmt: skip
     if pose_from == "nocs":
@@ -179,7 +184,7 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
                 keep = torch.zeros_like(keep).index_fill_(0, o.topk(min(MIN_GAUSSIANS, len(o))).indices, True)
             res["surface"].append(out.means[i][keep].numpy())
         if field:
-            res.update(field_view_metrics(out, b))
+            res.update(field_view_metrics(out_dev, b_dev))  # rendered where the model runs
     return res
 
 
@@ -558,6 +563,7 @@ def main(argv=None) -> int:
                     help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip
     ap.add_argument("--batch-size", type=int, default=32, help="samples per forward pass (default %(default)s)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    add_device_arg(ap)
     ap.add_argument("--seed", type=int, default=0, help="RANSAC seed (nocs) and mesh poses (--meshes)")
     ap.add_argument(
         "--meshes", default=None, help="folder of your mesh files (obj, ply, stl, glb, ...) instead of --split"
@@ -586,6 +592,7 @@ def main(argv=None) -> int:
     check_int(a.samples, "--samples", 1)
     check_int(a.refine, "--refine", 0)
     torch.set_num_threads(a.threads)
+    device = resolve_device(a.device)
     ds = None
     if a.nocs_dir:
         from .nocs_format import _four_floats, find_frames
@@ -595,6 +602,7 @@ def main(argv=None) -> int:
         model, blob = load_checkpoint(a.checkpoint)
         if a.refine and not model.cfg.use_field:
             raise BadInput(f"--refine needs a model with a field (Gaussians to render); {a.checkpoint} has none")
+        model = model.to(device)
         res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed, refine=a.refine)
         m = res.pop("meta")
         where = (
@@ -623,6 +631,7 @@ def main(argv=None) -> int:
     model, blob = load_checkpoint(a.checkpoint)
     if a.refine and not model.cfg.use_field:
         raise BadInput(f"--refine needs a model with a field (Gaussians to render); {a.checkpoint} has none")
+    model = model.to(device)  # read to the CPU (whatever device wrote it), then moved
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset
     print(f"medoid shapes of training seeds 0-{MEDOID_SEEDS - 1}: {time.perf_counter() - t0:.1f} s")

@@ -30,6 +30,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
+from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
 from .errors import ArgumentParser, BadInput, MissingFile
 from .files import atomic_write
 
@@ -204,7 +205,8 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
         raise BadInput("--refine needs a model with a field (Gaussians to render); this one has use_field=False")
     rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
     pts, uv, n_valid, n_dropped = sample_points(depth, mask, K, model.cfg.n_points, seed)
-    out = model(_crop_batch(rgb, pts[None], uv[None], cid))
+    batch = _crop_batch(rgb, pts[None], uv[None], cid)
+    out = outputs_to_cpu(model(batch_to(batch, module_device(model))))  # the model may sit on a GPU
     nocs = out.nocs[0].double().numpy()
     if pose_from == "head":
         R, t, size = (x[0].double().numpy() for x in (out.rotation, out.translation, out.size))
@@ -643,10 +645,15 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
+    add_device_arg(ap)
     a = ap.parse_args(argv)
     if a.refine < 0:
         raise BadInput(f"--refine must be an integer >= 0, got {a.refine}")
     torch.set_num_threads(1)
+    device = resolve_device(a.device)
+    # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it
+    # after checking the inputs, so a wrong input is reported before a slow load
+    model = load_model(a.checkpoint).to(device)
     truth, frame = None, None
     if a.rgb:
         missing = [f"--{k}" for k in ("depth", "mask", "intrinsics", "category") if getattr(a, k) is None]
@@ -654,7 +661,6 @@ def main(argv=None) -> int:
             raise BadInput(f"--rgb (a full frame) needs {', '.join(missing)} too")
         rgb, depth, mask = (read_image(getattr(a, k), f"--{k}") for k in ("rgb", "depth", "mask"))
         K = parse_intrinsics(a.intrinsics)
-        model = load_model(a.checkpoint)
         p = predict_frame(model, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
                           instance=a.instance, pose_from=a.pose_from, seed=a.seed, refine=a.refine)  # fmt: skip
         category, frame = a.category, (rgb, opencv_to_ours(K))
@@ -691,7 +697,6 @@ def main(argv=None) -> int:
                 raise BadInput(f"sample {a.index} is a {category}, not a {a.category}")
             true_nocs = np.where(rec["mask"][..., None], rec["nocs"] * NOCS_UNIT, np.nan)
             truth = {"R": rec["R"], "t": rec["t"], "size": rec["size"], "nocs": true_nocs}
-        model = load_model(a.checkpoint)
         p = predict(model, rgb, depth, mask, K, category, pose_from=a.pose_from, seed=a.seed, refine=a.refine)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # predict has warned about the same pixels
