@@ -291,6 +291,7 @@ def summarise(study: dict, runs: Path) -> dict:
         for k in ("wall_s", "step_s", "refine_s_per_crop"):
             if runs_[0].get(k) is not None:
                 mean[k], std[k] = _mean_std([r[k] for r in runs_])
+                mean[k + "_median"] = float(np.median([r[k] for r in runs_]))  # robust to one run on a loaded machine
         cat_mean, cat_std = {}, {}
         for c in runs_[0]["per_category"]:
             cat_mean[c], cat_std[c] = {}, {}
@@ -337,7 +338,8 @@ def format_markdown(summary: dict) -> str:
     c, arms = summary["config"], summary["arms"]
     lines = [f"# Ablation: {c['steps']} steps, batch {c['batch_size']}, trained on {c['data']}, scored on the "
              f"{c['n_test']} test samples of {c['test_data']}", "",
-             "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; step_s and wall are per run.",
+             "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step (training) and wall (train "
+             "and score) are the median run's.",
              "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | camera | laptop | mug (handle visible) "
              "| silhouette IoU | PSNR (dB) | s/step | wall (min) |", "|" + "---|" * 13]  # fmt: skip
     for name, a in arms.items():
@@ -345,8 +347,8 @@ def format_markdown(summary: dict) -> str:
         fronts = [_pm(cm[g], cs[g], "10deg5cm") if g in cm else "" for g in FRONTS]
         sil = _pm(m, s, "silhouette_iou")
         psnr = "" if math.isnan(m.get("psnr_masked", float("nan"))) else f"{m['psnr_masked']:.2f}"
-        step = f"{m['step_s']:.2f}" if "step_s" in m else ""
-        wall = f"{m['wall_s'] / 60:.1f}" if "wall_s" in m else ""
+        step = f"{m['step_s_median']:.2f}" if "step_s_median" in m else ""
+        wall = f"{m['wall_s_median'] / 60:.1f}" if "wall_s_median" in m else ""
         lines.append(f"| {name} | {len(a['seeds'])} | {_pm(m, s, '10deg5cm')} | {_pm(m, s, '5deg2cm')} | "
                      f"{_pm(m, s, 'IoU75')} | {_pm(m, s, 'VUS@10deg5cm')} | {' | '.join(fronts)} | {sil} | {psnr} | "
                      f"{step} | {wall} |")  # fmt: skip

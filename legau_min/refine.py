@@ -8,7 +8,10 @@ very crop are placed in the crop's camera by the predicted pose and size,
 
 and the update (w, dt, s) (a rotation tangent vector about the object's centre in camera axes, a translation
 in units of the first diagonal d0, a log scale) is optimised with Adam for N steps so that the splatted
-silhouette and depth match the observed mask and depth. Only inputs the model already has are read (depth,
+silhouette matches the observed mask (and, when their weights are set, the splatted depth the observed depth
+and the splatted features the frozen encoder's). The defaults (silhouette only, steps of 0.003) were chosen on
+the val split: the field's surface sits a few hundredths of a diagonal off the object's, so depth pulled the
+translation away, and larger steps fitted the field's own errors (README, "Test-time refinement"). Only inputs the model already has are read (depth,
 mask, K): no ground truth.
 
 Robustness, each a choice written down:
