@@ -153,7 +153,9 @@ def test_cli_on_frame_files(capsys, tmp_path, model, frame):
     argv = base + ["--mask", str(tmp_path / "mask.png"), "--depth-scale", "0.001", "--json", str(tmp_path / "p.json")]
     assert main(argv + ["--out", str(out)]) == 0
     rec = json.loads((tmp_path / "p.json").read_text())
-    assert set(rec) == {"R", "t", "size", "category", "pose_from", "refine", "refined", "crop"} and set(rec["crop"]) == {
+    assert set(rec) == {"R", "t", "size", "category", "pose_from", "refine", "refined", "crop"} and set(
+        rec["crop"]
+    ) == {
         "x0",
         "y0",
         "side",
