@@ -13,3 +13,14 @@ def model():
     prediction paths, whose tests compare paths with each other, not with the truth."""
     torch.manual_seed(0)
     return LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()).eval()
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory):
+    """An untrained `tiny` LEGAU (seed 0) saved as a checkpoint file: for the commands that read one."""
+    from legau_min.checkpoints import save_checkpoint
+
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
+    save_checkpoint(path, LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()), step=0)
+    return path

@@ -23,7 +23,7 @@ from legau_min.__main__ import main
 from legau_min.data import SAMPLES_DIR
 from legau_min.errors import BadInput, UserError
 from legau_min.files import LOCK_NAME, folder_lock
-from legau_min.train import read_checkpoint, save_checkpoint
+from legau_min.train import read_checkpoint
 
 torch.set_num_threads(1)
 REPO = Path(__file__).resolve().parent.parent
@@ -47,17 +47,6 @@ def assert_user_error(capsys, expected: str, *argv) -> str:
     assert len(lines) == 1 and lines[0].startswith("error: "), err
     assert expected in lines[0], lines[0]
     return lines[0]
-
-
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    from legau_min.encoder import load_image_encoder
-    from legau_min.model import LEGAU, Config
-
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    save_checkpoint(path, LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()), step=0)
-    return path
 
 
 @pytest.fixture(scope="module")

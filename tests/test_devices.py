@@ -8,11 +8,9 @@ import torch
 from legau_min import devices, splat_gsplat
 from legau_min.__main__ import main
 from legau_min.data import SAMPLES_DIR, LegauDataset
-from legau_min.encoder import load_image_encoder
 from legau_min.errors import BadInput
-from legau_min.model import LEGAU, Config
 from legau_min.splat import bench_scene, rasterize
-from legau_min.train import TrainConfig, load_checkpoint, save_checkpoint, train
+from legau_min.train import TrainConfig, load_checkpoint, train
 
 torch.set_num_threads(1)
 CUDA = torch.cuda.is_available()
@@ -33,14 +31,6 @@ def no_cuda(monkeypatch):
     """This machine as one without CUDA, whatever it has."""
     monkeypatch.setattr(devices, "cuda_available", lambda: False)
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-
-
-@pytest.fixture(scope="module")
-def tiny_ckpt(tmp_path_factory):
-    torch.manual_seed(0)
-    path = tmp_path_factory.mktemp("ck") / "tiny.pt"
-    save_checkpoint(path, LEGAU(Config.tiny(feature_dim=16), image_encoder=load_image_encoder()), step=0)
-    return path
 
 
 def test_resolve_device(no_cuda):
