@@ -520,8 +520,8 @@ def run_study(study: dict, runs: Path, out: Path, parallel: int, resume: bool, o
                         break
                     if j["after"] is not None and (j["after"] in started or j["after"] in {p["name"] for p in pending}):
                         continue  # its base run is not finished yet
-                    if j["after"] is not None and not Path(j["checkpoint"]).exists():
-                        unfinished.append(j["name"])
+                    if j["after"] is not None and not (Path(j["checkpoint"]).parent / "result.json").exists():
+                        unfinished.append(j["name"])  # its base run stopped before the end: score it later
                         pending.remove(j)
                         continue
                     j["budget_min"] = max(left, 1e-3) if max_minutes else 0.0
