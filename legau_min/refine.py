@@ -9,10 +9,10 @@ very crop are placed in the crop's camera by the predicted pose and size,
 and the update (w, dt, s) (a rotation tangent vector about the object's centre in camera axes, a translation
 in units of the first diagonal d0, a log scale) is optimised with Adam for N steps so that the splatted
 silhouette matches the observed mask (and, when their weights are set, the splatted depth the observed depth
-and the splatted features the frozen encoder's). The defaults (silhouette only, steps of 0.003) were chosen on
-the val split: the field's surface sits a few hundredths of a diagonal off the object's, so depth pulled the
-translation away, and larger steps fitted the field's own errors (README, "Test-time refinement"). Only inputs the model already has are read (depth,
-mask, K): no ground truth.
+and the splatted features the frozen encoder's). Only inputs the model already has are read (depth, mask, K):
+no ground truth. The defaults (silhouette only, steps of 0.003) were chosen on the val split: the field's surface
+sits a few hundredths of a diagonal off the object's, so depth pulled the translation away, and larger steps
+fitted the field's own errors (README, "Test-time refinement").
 
 Robustness, each a choice written down:
 - occluded pixels are ignored: outside the visible mask, an observed depth more than `occlusion_margin`
@@ -55,7 +55,7 @@ class RefineConfig:
     depth_scale: float = 0.02  # Cauchy scale of the depth residual, object diagonals
     occlusion_margin: float = 0.02  # observed depth this far (diagonals) in front of the render = an occluder
     w_feature: float = 0.0  # weight of the semantic-feature term (1 - cosine against the frozen encoder's PCA)
-    relative_depth: bool = True  # compare depth up to a per-crop offset (the field's surface sits inside the object)
+    relative_depth: bool = True  # compare depth up to a per-crop offset (the field's surface is offset)
 
 
 def so3_exp(w: torch.Tensor) -> torch.Tensor:
