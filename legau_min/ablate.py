@@ -12,7 +12,8 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
     no_semantic   semantic_features=False: Gaussians without feature channels (no feature loss)
     no_text       use_text=False: no text embedding; the category enters only via its mean size
     text_cross1   the paper's text conditioning: cross-attention to the one prompt token
-    no_render     the field's tokens kept, no rendered losses (render_objects=0): the decoder never trains
+    no_render     the field's tokens kept, no rendered and no 3D losses (render_objects=0, field_samples=0): the
+                  decoder never trains
     nocs_pose     `full`'s checkpoints, pose by NOCS + RANSAC Umeyama instead of the pose head
     <arm>_refineN `<arm>`'s checkpoints, head pose refined for N steps through the field (refine.py)
 
@@ -68,7 +69,7 @@ ARMS = {
     "no_semantic": Arm("Gaussians without feature channels", model={"semantic_features": False}),
     "no_text": Arm("no text embedding (mean size only)", model={"use_text": False}),
     "text_cross1": Arm("the paper's cross-attention to one text token", model={"text_mode": "cross1"}),
-    "no_render": Arm("field tokens kept, no rendered losses", train={"render_objects": 0}),
+    "no_render": Arm("field tokens kept, no field losses", train={"render_objects": 0, "field_samples": 0}),
 }
 DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN
 MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 3 seeds for these

@@ -21,20 +21,28 @@ from .files import atomic_write, read_tagged
 from .model import LEGAU, Config
 
 CKPT_FORMAT = "legau_min.checkpoint"
-CKPT_VERSION = 2  # bump when the file layout or the model changes: older files then fail to load with a clear message
+CKPT_VERSION = 3  # bump when the file layout or the model changes: older files then fail to load with a clear message
 # 2: Config.opacity_gain, point_rgb, colour_from_points (a version-1 file would load them as defaults that it was not trained with)
+# 3: local attention in four groups (xy, xz, yz, local; version 2 ran it in two), Config.plane_upsample and the
+#    16^3 grid (a version-2 file would load with a decoder it was not trained with)
+RETRAIN = (
+    "python -m legau_min train --config small --data data/legau_small --out runs/legau_small --steps 5000 --threads 1"
+)
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"
 
 
 def config_from_dict(cls, d: dict, what: str, path):
     """Rebuild a dataclass from its saved `asdict` (lists back to tuples); a clear error for unknown fields."""
     known = {f.name for f in fields(cls)}
-    unknown = sorted(set(d) - known)
+    unknown, missing = sorted(set(d) - known), sorted(known - set(d))
     if unknown:
         raise BadFile(
             f"{path}: its {what} has fields {unknown} that this code's {cls.__name__} does not know: it was "
             "written by another version of legau_min; retrain it or use the matching code"
         )
+    if missing:  # a default would describe a model the file was not trained as
+        raise BadFile(f"{path}: its {what} lacks the fields {missing} of this code's {cls.__name__}: it was written "
+                      f"by an older legau_min; train a new one with `{RETRAIN}`")  # fmt: skip
 
     def tup(v):
         return tuple(tup(x) for x in v) if isinstance(v, list) else v
@@ -71,10 +79,8 @@ def save_checkpoint(path, model: LEGAU, step: int, tc=None, optimizer=None, **ex
 def read_checkpoint(path) -> dict:
     """The raw checkpoint dict, after checking that it is a complete legau_min checkpoint of this version."""
     path = Path(path)
-    fix = (
-        f"train one with `python -m legau_min train --out runs/NAME` (the shipped one is {SHIPPED_CHECKPOINT}); "
-        "a truncated copy: copy it again"
-    )
+    fix = (f"train one with `{RETRAIN}` (README, Reproduce; the shipped one is {SHIPPED_CHECKPOINT}); a truncated "
+           "copy: copy it again")  # fmt: skip
     blob = read_tagged(path, CKPT_FORMAT, CKPT_VERSION, "checkpoint", fix)
     for key in ("model_config", "state_dict", "step"):
         if key not in blob:
@@ -105,7 +111,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
     except RuntimeError as e:
         raise BadFile(
             f"{path}: its weights do not fit the model its config describes (written by another version of "
-            f"model.py?); retrain it. Details: {str(e)[:400]}"
+            f"model.py?); retrain it. Details: {' '.join(str(e).split())[:400]}"
         ) from e
     return model.eval(), blob
 

@@ -85,6 +85,7 @@ class Batch:
     sup_mask: torch.Tensor  # (B, V, 1, h, w) bool
     sup_viewmat: torch.Tensor  # (B, V, 4, 4) canonical-to-camera, OpenCV axes
     sup_K: torch.Tensor  # (B, V, 3, 3) intrinsics of the supervision views, pixels
+    surface: torch.Tensor | None = None  # (B, 2048, 3) the instance's true-surface points, canonical (the 3D target)
 
     def to(self, device) -> Batch:
         """A copy with every tensor moved to `device`."""
@@ -314,6 +315,7 @@ def decode_sample(rec: dict, text_emb: np.ndarray, category: int, instance: int,
         "sup_mask": f(np.ascontiguousarray(inst["sup_mask"][j]))[:, None],
         "sup_viewmat": f(inst["sup_viewmat"][j].astype(np.float32)),
         "sup_K": f(inst["sup_K"][j].astype(np.float32)),
+        **({"surface": f(inst["surface"][j].astype(np.float32))} if "surface" in inst else {}),
     }
 
 
@@ -323,7 +325,10 @@ def collate(items: list[dict]) -> Batch:
         raise ValueError("collate needs at least one sample")
     out = {}
     for fdef in fields(Batch):
-        vals = [it[fdef.name] for it in items]
+        vals = [it.get(fdef.name) for it in items]
+        if fdef.name == "surface" and any(v is None for v in vals):
+            out[fdef.name] = None  # optional: rows from frames without a mesh carry none
+            continue
         out[fdef.name] = vals if fdef.name == "sym" else torch.stack(vals)
     return Batch(**out)
 

@@ -62,15 +62,16 @@ def _first_mug(ds) -> int:
 DEMO_VIEWS = (0, 1)  # the supervision views drawn (of the instance's 8; view 0 looks from above, 1 from the side)
 
 
-def field_view_scores(pred, views, true_rgb, true_mask) -> dict:
+def field_view_scores(pred, views, true_rgb, true_mask, true_depth=None) -> dict:
     """Render `pred`'s Gaussians from the given views and score them like `eval` does, per view.
 
     views: (viewmats (V, 4, 4), Ks (V, 3, 3), res); true_rgb (V, 3, h, w) in [0, 1]; true_mask (V, 1, h, w)
-    bool. Returns {"silhouette_iou", "psnr_masked", "psnr_flat_oracle"}: (V,) numpy each.
+    bool; true_depth (V, h, w) canonical units or None. Returns {"silhouette_iou", "psnr_masked",
+    "psnr_flat_oracle"} and, with true_depth, "depth_err_masked": (V,) numpy each.
     """
     import torch
 
-    from .evaluate import flat_colour_views, masked_psnr, silhouette_iou
+    from .evaluate import flat_colour_views, masked_depth_error, masked_psnr, silhouette_iou
     from .splat import rasterize
 
     vm, Ks, res = views
@@ -81,11 +82,16 @@ def field_view_scores(pred, views, true_rgb, true_mask) -> dict:
         r = rasterize(rep(g["means"]), rep(g["quats"]), rep(g["scales"]), rep(g["opacities"]), rep(g["colors"]),
                       vm, Ks, res, res)  # fmt: skip
     rgb = r.color.clamp(0, 1).permute(0, 3, 1, 2)
-    return {
+    res = {
         "silhouette_iou": silhouette_iou(r.alpha, true_mask[:, 0]).numpy(),
         "psnr_masked": masked_psnr(rgb, true_rgb, true_mask).numpy(),
         "psnr_flat_oracle": masked_psnr(flat_colour_views(true_rgb, true_mask), true_rgb, true_mask).numpy(),
     }
+    if true_depth is not None:
+        res["depth_err_masked"] = masked_depth_error(
+            r.depth, torch.as_tensor(true_depth), r.alpha, true_mask[:, 0]
+        ).numpy()
+    return res
 
 
 def _title_field_panels(fig, scores) -> None:
@@ -143,19 +149,20 @@ def model_demo(a) -> int:
     true_nocs = np.where(crop_mask[..., None], rec["nocs"].astype(np.float64) * NOCS_UNIT, np.nan)
     sup, vs = ds.instances, list(DEMO_VIEWS)
     views = (torch.as_tensor(sup["sup_viewmat"][inst][vs]), torch.as_tensor(sup["sup_K"][inst][vs]),
-             sup["sup_rgb"][inst][vs], sup["sup_rgb"].shape[2])  # fmt: skip
+             sup["sup_rgb"][inst][vs], sup["sup_rgb"].shape[2], sup["sup_depth"][inst][vs])  # fmt: skip
     fig = prediction_figure(p, rec["rgb"], rec["K"], truth={"R": R, "t": t, "size": size, "nocs": true_nocs},
                             views=views, title=f"legau_min: a held-out {name}, regressed pose",
                             nocs_map=nocs_map)  # fmt: skip
     if p.gaussians is not None:
         true_rgb = torch.as_tensor(sup["sup_rgb"][inst][vs]).permute(0, 3, 1, 2).float() / 255
         true_mask = torch.as_tensor(sup["sup_mask"][inst][vs])[:, None]
-        scores = field_view_scores(p, (views[0], views[1], views[3]), true_rgb, true_mask)
+        scores = field_view_scores(p, (views[0], views[1], views[3]), true_rgb, true_mask, views[4])
         _title_field_panels(fig, scores)
         for v, view in enumerate(vs):
-            iou, psnr, flat = (scores[k][v] for k in ("silhouette_iou", "psnr_masked", "psnr_flat_oracle"))
-            print(f"  field, supervision view {view}: silhouette IoU {iou:.3f}, masked PSNR {psnr:.2f} dB "
-                  f"(flat-colour oracle {flat:.2f} dB)")  # fmt: skip
+            iou, psnr, flat, de = (scores[k][v] for k in ("silhouette_iou", "psnr_masked", "psnr_flat_oracle",
+                                                           "depth_err_masked"))  # fmt: skip
+            print(f"  field, supervision view {view}: silhouette IoU {iou:.3f}, depth error {de:.4f} (canonical "
+                  f"units), masked PSNR {psnr:.2f} dB (flat-colour oracle {flat:.2f} dB)")  # fmt: skip
     out = Path(a.out)
     save_figure(fig, out / "demo.png")
     print(f"wrote {out / 'demo.png'}")

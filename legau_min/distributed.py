@@ -213,20 +213,29 @@ def check_divisible(batch_size: int, render_objects: int, world: int) -> None:
         )
 
 
-def shard_step(idx: np.ndarray, views: np.ndarray, ranks: Ranks) -> tuple[np.ndarray, np.ndarray]:
-    """This rank's share of one step's choice: idx (B,) samples, the first S of them rendered from views (S, Vr).
+def shard_step(
+    idx: np.ndarray, views: np.ndarray, ranks: Ranks, n_field: int | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """This rank's share of one step's choice: idx (B,) samples, the first S of them rendered from views (S, Vr),
+    the first n_field of them (S <= n_field <= B; None: S) with their Gaussians decoded.
 
-    Rank r takes the r-th contiguous 1/N of the S rendered samples (with their views) followed by the r-th 1/N
-    of the other B - S: its own rendered samples stay first, as train.loss_terms expects. The union over the
-    ranks is the whole batch, each sample once. Returns (idx (B/N,), views (S/N, Vr)).
+    Rank r takes the r-th contiguous 1/N of the S rendered samples (with their views), then the r-th 1/N of the
+    n_field - S other decoded ones, then the r-th 1/N of the rest: its own rendered and decoded samples stay
+    first, as train.loss_terms expects. The union over the ranks of each of the three parts is that part of the
+    whole batch, each sample once. Returns (idx (B/N,), views (S/N, Vr)).
     """
     if not ranks.enabled:
         return idx, views
     B, S, N, r = len(idx), len(views), ranks.world, ranks.rank
+    F = S if n_field is None else n_field
     check_divisible(B, S, N)
-    s, o = S // N, (B - S) // N
-    rendered, others = idx[:S], idx[S:]
-    return np.concatenate([rendered[r * s : (r + 1) * s], others[r * o : (r + 1) * o]]), views[r * s : (r + 1) * s]
+    if (F - S) % N:
+        raise BadInput(f"the {F - S} decoded samples beyond the rendered ones (--field-samples minus --render-objects) "
+                       f"do not divide by the world size {N}: choose --field-samples so that they do")  # fmt: skip
+    parts = [idx[:S], idx[S:F], idx[F:]]
+    own = [p[r * (len(p) // N) : (r + 1) * (len(p) // N)] for p in parts]
+    s = S // N
+    return np.concatenate(own), views[r * s : (r + 1) * s]
 
 
 # --- the losses ----------------------------------------------------------------------------------------

@@ -22,7 +22,9 @@ What is measured (metrics.py holds the definitions; GUIDE section 4):
   (black background, as the supervision renders) and compared with the true renders: `silhouette_iou`, the IoU
   of (rendered alpha > 0.5) with the true mask; `psnr_masked`, the RGB PSNR (dB, data range 1) over the true
   mask's pixels; `psnr_flat_oracle`, the same PSNR for the view painted in the object's true mean colour in that
-  view, the floor a field must beat (GUIDE section 9). Each is a mean over views, then over samples.
+  view, the floor a field must beat; `depth_err_masked`, the mean |rendered expected depth - true depth|
+  (canonical units) over the pixels inside the true mask where alpha > 0.5, at the true pose: how far the field's
+  surface sits from the object's. Each is a mean over views, then over samples.
 """
 
 from __future__ import annotations
@@ -48,7 +50,7 @@ ACC_KEYS = ["IoU25", "IoU50", "IoU75", "5deg2cm", "5deg5cm", "10deg2cm", "10deg5
 OPACITY_MIN = 0.5  # Gaussians at or above this opacity count as the predicted surface
 MIN_GAUSSIANS = 64  # fallback when no Gaussian reaches OPACITY_MIN
 ALPHA_MIN = 0.5  # a rendered pixel with alpha above this is inside the predicted silhouette
-FIELD_KEYS = ["silhouette_iou", "psnr_masked", "psnr_flat_oracle"]
+FIELD_KEYS = ["silhouette_iou", "depth_err_masked", "psnr_masked", "psnr_flat_oracle"]
 """Per-sample field metrics (means over the supervision views), in per_sample, per_category and overall."""
 SHAPE_KEYS = ["chamfer_l1", "chamfer_l1_medoid"]
 MEDOID_SEEDS = 16  # the canonical medoid is chosen among the training shape seeds 0 .. MEDOID_SEEDS - 1
@@ -83,6 +85,21 @@ def masked_psnr(rgb: torch.Tensor, true_rgb: torch.Tensor, mask: torch.Tensor, m
     return torch.where(n > 0, psnr, torch.full_like(psnr, float("nan")))
 
 
+def masked_depth_error(depth: torch.Tensor, true_depth: torch.Tensor, alpha: torch.Tensor, mask: torch.Tensor,
+                       threshold: float = ALPHA_MIN) -> torch.Tensor:  # fmt: skip
+    """Mean |rendered depth - true depth| over the pixels inside the true mask where alpha > threshold, per view.
+
+    depth: (..., h, w) the rendered expected depth sum(w z) / sum(w); true_depth: (..., h, w) the true z (canonical
+    units, object diagonal 1); alpha: (..., h, w); mask: (..., h, w) bool. Returns (...) float64, NaN where no
+    pixel qualifies. Only pixels that both the truth and the render cover are scored, so the number is the
+    surface's position error, not the silhouette's (silhouette_iou measures that).
+    """
+    m = mask.bool() & (alpha > threshold)
+    err = ((depth.double() - true_depth.double()).abs() * m).sum((-2, -1))
+    n = m.sum((-2, -1))
+    return torch.where(n > 0, err / n.clamp(min=1), torch.full_like(err, float("nan")))
+
+
 def flat_colour_views(true_rgb: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
     """(..., 3, h, w): each view painted in the true object's mean colour (per channel, over the mask's pixels
     of that view). The flat-colour oracle: `masked_psnr` of it is what a field with one right colour scores."""
@@ -106,6 +123,7 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
     (B, V, 3, 3)). Renders about `chunk_images` views per rasterizer call, so memory stays small. Returns
     {FIELD_KEYS: (B,) float64}: each the mean over views (psnr over the views with a non-empty mask).
     """
+    from .splat import drop_transparent
     from .splat_gsplat import rasterize_torch as rasterize  # splat.rasterize on out's device (a GPU too)
 
     B, V, _, h, w = b.sup_rgb.shape
@@ -115,12 +133,19 @@ def field_view_metrics(out, b, chunk_images: int = 32) -> dict[str, np.ndarray]:
         rows = slice(i, min(i + step, B))
         S = rows.stop - rows.start
         # (B, K, ...) -> (S * V, K, ...): each sample's Gaussians once per view
-        g = [x[rows, None].expand(S, V, *x.shape[1:]).reshape(S * V, *x.shape[1:])
-             for x in (out.means, out.quats, out.scales, out.opacities, out.colors)]  # fmt: skip
-        r = rasterize(*g, b.sup_viewmat[rows].reshape(S * V, 4, 4), b.sup_K[rows].reshape(S * V, 3, 3), w, h)
+        kept = drop_transparent(
+            out.opacities[rows], out.means[rows], out.quats[rows], out.scales[rows], out.colors[rows]
+        )  # the same image: Gaussians below alpha 1/255 never show
+        o, m, q, sc, c = (x[:, None].expand(S, V, *x.shape[1:]).reshape(S * V, *x.shape[1:]) for x in kept)
+        r = rasterize(
+            m, q, sc, o, c, b.sup_viewmat[rows].reshape(S * V, 4, 4), b.sup_K[rows].reshape(S * V, 3, 3), w, h
+        )
         rgb = r.color.reshape(S, V, h, w, 3).permute(0, 1, 4, 2, 3).clamp(0, 1)
         true, mask = b.sup_rgb[rows], b.sup_mask[rows]
-        per_view["silhouette_iou"].append(silhouette_iou(r.alpha.reshape(S, V, h, w), mask[:, :, 0]))
+        alpha = r.alpha.reshape(S, V, h, w)
+        per_view["silhouette_iou"].append(silhouette_iou(alpha, mask[:, :, 0]))
+        depth = r.depth.reshape(S, V, h, w)
+        per_view["depth_err_masked"].append(masked_depth_error(depth, b.sup_depth[rows][:, :, 0], alpha, mask[:, :, 0]))
         per_view["psnr_masked"].append(masked_psnr(rgb, true, mask))
         per_view["psnr_flat_oracle"].append(masked_psnr(flat_colour_views(true, mask), true, mask))
     return {k: _nanmean(torch.cat(v), 1).cpu().numpy() for k, v in per_view.items()}
@@ -411,9 +436,17 @@ def format_tables(res: dict, title: str = "") -> str:
                                    ("trans err (cm)", "trans_cm_mean")], lambda m, k: pct(m, k) if k in ACC_KEYS else cm(m, k))]  # fmt: skip
     shape_cols = [("Chamfer Gaussians", "chamfer_l1"), ("Chamfer medoid shape", "chamfer_l1_medoid"),
                   ("empty fields", "empty_fields"), ("silhouette IoU", "silhouette_iou"),
+                  ("depth error masked", "depth_err_masked"),
                   ("PSNR masked (dB)", "psnr_masked"), ("PSNR flat oracle (dB)", "psnr_flat_oracle")]  # fmt: skip
     shape_cols = [(c, k) for c, k in shape_cols if k in res["overall"]]
-    digits = {"chamfer_l1": 4, "chamfer_l1_medoid": 4, "silhouette_iou": 3, "psnr_masked": 2, "psnr_flat_oracle": 2}
+    digits = {
+        "chamfer_l1": 4,
+        "chamfer_l1_medoid": 4,
+        "silhouette_iou": 3,
+        "depth_err_masked": 4,
+        "psnr_masked": 2,
+        "psnr_flat_oracle": 2,
+    }
 
     def shape_fmt(m, k):
         return "" if k not in m else str(m[k]) if k == "empty_fields" else f"{m[k]:.{digits[k]}f}"

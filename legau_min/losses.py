@@ -354,6 +354,54 @@ def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = True) -> 
     return tuple(t.detach() for t in tensors)
 
 
+# --- the field's 3D shape target (not in the paper) ---------------------------------------------------
+
+
+def surface_cells(surface: torch.Tensor, grid: tuple) -> tuple[torch.Tensor, torch.Tensor]:
+    """Which cells of the Gaussian grid the true surface passes through, and where, from surface samples.
+
+    surface: (B, P, 3) points on the instance's true surface, canonical cube [-0.5, 0.5]^3; grid: (gx, gy, gz),
+    the decoder's grid (cell k = (ix gy + iy) gz + iz, x slowest, as `GaussianDecoder.centres`).
+    Returns occupied (B, K) bool, True where at least one point falls in the cell, and centroid (B, K, 3), the
+    mean of those points (the cell's centre where the cell is empty). The cells the surface passes through
+    are a shell one cell thick: the shape at the grid's resolution.
+    """
+    B, P, _ = surface.shape
+    g = torch.tensor(grid, device=surface.device)
+    cell = ((surface + 0.5) * g).floor().long().clamp_min(0).minimum(g - 1)  # (B, P, 3)
+    k = (cell[..., 0] * grid[1] + cell[..., 1]) * grid[2] + cell[..., 2]  # (B, P)
+    K = math.prod(grid)
+    count = surface.new_zeros(B, K).scatter_add_(1, k, torch.ones_like(k, dtype=surface.dtype))
+    total = surface.new_zeros(B, K, 3).scatter_add_(1, k[..., None].expand(-1, -1, 3), surface)
+    axes = [(torch.arange(n, device=surface.device, dtype=surface.dtype) + 0.5) / n - 0.5 for n in grid]
+    centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).view(1, K, 3)
+    occupied = count > 0
+    centroid = torch.where(occupied[..., None], total / count.clamp_min(1)[..., None], centres)
+    return occupied, centroid
+
+
+def shape_losses(means: torch.Tensor, opacities: torch.Tensor, surface: torch.Tensor, grid: tuple) -> dict:
+    """The field's 3D terms against the instance's true surface (the data carries its mesh): a direct target for
+    the shape, which eight 32 px views under-determine (a Gaussian that no view rejects can float).
+
+    means (B, K, 3) and opacities (B, K) of the decoded Gaussians, in the decoder's grid order; surface (B, P, 3)
+    true surface points (canonical); grid (gx, gy, gz). With `surface_cells`' shell:
+      occupancy  balanced binary cross-entropy of the opacities against the shell: the mean over shell cells of
+                 -log(alpha) plus the mean over the other cells of -log(1 - alpha), halved (the shell holds ~10 %
+                 of the cells, and an unbalanced mean would learn "all transparent");
+      anchor     L1 (canonical units) from each shell Gaussian's mean to the centroid of the surface points in
+                 its cell: the Gaussians sit on the surface, not at the cell centres.
+    Returns {"occupancy", "anchor"} scalars.
+    """
+    occupied, centroid = surface_cells(surface, grid)
+    occ = occupied.to(opacities.dtype)
+    a = opacities.clamp(1e-6, 1 - 1e-6)
+    bce_in = -(a.log() * occ).sum() / mean_denominator(occ.sum())
+    bce_out = -((1 - a).log() * (1 - occ)).sum() / mean_denominator((1 - occ).sum())
+    anchor = _masked_mean((means - centroid).abs().sum(-1), occupied)
+    return {"occupancy": 0.5 * (bce_in + bce_out), "anchor": anchor}
+
+
 # --- the total -------------------------------------------------------------------------------------
 
 
@@ -384,7 +432,10 @@ class LossWeights:
     depth: float = 1.0  # lambda_d, on the masked depth L1 (canonical units); the paper's 0.02 leaves shape unlearned
     feature: float = 0.3  # lambda_f, on 1 - cosine of the features (paper)
     mask: float = 5.0  # on the silhouette L1 of alpha (not in the paper: stops the field's collapse)
+    occupancy: float = 1.0  # on the balanced BCE of opacity against the true surface's cells (not in the paper)
+    anchor: float = 10.0  # on the L1 from a shell Gaussian's mean to the surface in its cell (not in the paper)
     render_to_trunk: float = 0.01  # factor on the rendered terms' gradient in the shared trunk (1 = paper's sum)
+    shape_to_trunk: float = 0.01  # factor on the 3D terms' gradient in the shared trunk (occupancy, anchor)
     # --- options (not weights) ---
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
     feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)
@@ -393,19 +444,24 @@ class LossWeights:
     def paper(cls, **kw) -> LossWeights:
         """The paper's weights (sec. 4: nocs 2.0, pose 0.3, rgb 5.0, ssim 1.0, depth 0.02, feature 0.3) and its plain
         sum: no silhouette term, the full rendered gradient in the trunk."""
-        return cls(**{**dict(depth=0.02, mask=0.0, render_to_trunk=1.0), **kw})
+        return cls(**{**dict(depth=0.02, mask=0.0, occupancy=0.0, anchor=0.0, render_to_trunk=1.0), **kw})
 
 
 RENDERED_TERMS = ("rgb_l1", "rgb_ssim", "depth", "feature", "mask")
-"""The terms computed from splatted Gaussians (the field's branch); the others are the NOCS and pose terms."""
-LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask")
+"""The terms computed from splatted Gaussians; with SHAPE_TERMS they form the field's branch."""
+SHAPE_TERMS = ("occupancy", "anchor")
+"""The field's 3D terms against the true surface (`shape_losses`)."""
+FIELD_TERMS = RENDERED_TERMS + SHAPE_TERMS
+"""Every term that reaches the network only through the Gaussian decoder; the others are the NOCS and pose terms."""
+LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask", "occupancy", "anchor")
 """The names `total_loss` accepts, as returned by the loss functions above."""
 
 
 def term_factors(w: LossWeights) -> dict[str, float]:
     """{term: the factor it enters the total with}, for every name in LOSS_TERMS."""
     return {"nocs": w.nocs, "rot": w.pose, "trans": w.pose, "size": w.pose, "rgb_l1": w.rgb,
-            "rgb_ssim": w.rgb * w.ssim, "depth": w.depth, "feature": w.feature, "mask": w.mask}  # fmt: skip
+            "rgb_ssim": w.rgb * w.ssim, "depth": w.depth, "feature": w.feature, "mask": w.mask,
+            "occupancy": w.occupancy, "anchor": w.anchor}  # fmt: skip
 
 
 def total_loss(

@@ -89,10 +89,14 @@ class Config:
     # --- field embedding and Gaussians ---
     use_field: bool = True  # ablation: False = no triplane tokens and no Gaussian branch
     plane_channels: int = 32  # C_F: channels of the learned planes (projected to C) and of the decoded planes
-    gaussian_grid: tuple = (12, 12, 12)  # (gx, gy, gz) regular grid of Gaussian centres in the cube: K = product
+    plane_upsample: int = 2  # the decoder upsamples the refined R x R planes to (R f) x (R f) texels (f a power of 2)
+    gaussian_grid: tuple = (16, 16, 16)  # (gx, gy, gz) regular grid of Gaussian centres in the cube: K = product
     semantic_features: bool = True  # ablation: False = no per-Gaussian feature channels (no feature loss)
     feature_dim: int = 16  # C_f, feature channels per Gaussian; must equal the FeaturePCA width of the targets
     decoder_hidden: int = 64  # hidden width of the Gaussian attribute MLP
+    field_from_points: bool = (
+        True  # the observed points, at their predicted NOCS, are projected into the decoded planes
+    )
     offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
     scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
     init_opacity: float = 0.1  # opacity at initialisation (mostly transparent, GUIDE section 3)
@@ -137,7 +141,7 @@ class Config:
         step is the paper's cross-attention to one token. Constructible and countable; not meant for a CPU.
         """
         d = dict(width=256, n_heads=8, n_blocks=12, mlp_ratio=4.0, pointnet_hidden=(128, 128), plane_res=32)
-        d.update(plane_channels=32, gaussian_grid=(64, 32, 64), text_mode="cross1")
+        d.update(plane_channels=32, plane_upsample=1, gaussian_grid=(64, 32, 64), text_mode="cross1")
         d.update(decoder_hidden=128, head_hidden=256, pose_hidden=128)
         return cls(**{**d, **kw})
 
@@ -152,6 +156,14 @@ class Config:
             raise ValueError(f"Config.n_interp must be in [1, plane_res**2 = {self.n_local}], got {self.n_interp}")
         if len(self.gaussian_grid) != 3 or min(self.gaussian_grid) < 1:
             raise ValueError(f"Config.gaussian_grid must be three positive counts, got {self.gaussian_grid}")
+        f = self.plane_upsample
+        if not (isinstance(f, int) and f in (1, 2, 4, 8)):
+            raise ValueError(f"Config.plane_upsample must be 1, 2, 4 or 8 (x2 pixel-shuffle stages), got {f!r}")
+        if max(self.gaussian_grid) > 2 * self.plane_res * f:
+            raise ValueError(
+                f"Config.gaussian_grid {tuple(self.gaussian_grid)} is finer than two Gaussians per decoded texel "
+                f"(planes {self.plane_res} x {f} = {self.plane_res * f} texels): raise plane_upsample or coarsen the grid"
+            )
 
 
 # --------------------------------------------------------------------------------------------------
@@ -414,6 +426,25 @@ def sample_triplane_grid(planes: torch.Tensor, weights: tuple) -> torch.Tensor:
     return a_xy[:, :, :, None] + a_xz[:, :, None] + a_yz[:, None]
 
 
+def project_to_planes(xyz: torch.Tensor, feats: torch.Tensor, res: int) -> torch.Tensor:
+    """Scatter-mean point features into the three planes: the inverse of `sample_triplane`'s read (ConvONet).
+
+    xyz: (B, N, 3) canonical positions in [-0.5, 0.5]^3 (outside: held at the border texel); feats: (B, N, D).
+    Returns (B, 3, res, res, D) channels last, [b, p, row j (v), column i (u)] with (u, v) = PLANE_AXES[p] as in
+    `sample_triplane`: texel (j, i) of plane p holds the mean feature of the points whose projection falls in it
+    (nearest texel), zero where none does.
+    """
+    B, N, D = feats.shape
+    cells = ((xyz + 0.5) * res).floor().long().clamp(0, res - 1)  # (B, N, 3) texel index per axis
+    out = []
+    for a, b in PLANE_AXES:
+        k = cells[..., b] * res + cells[..., a]  # (B, N): row v = axis b, column u = axis a
+        total = feats.new_zeros(B, res * res, D).scatter_add_(1, k[..., None].expand(-1, -1, D), feats)
+        count = feats.new_zeros(B, res * res).scatter_add_(1, k, torch.ones_like(k, dtype=feats.dtype))
+        out.append((total / count.clamp_min(1)[..., None]).view(B, res, res, D))
+    return torch.stack(out, 1)
+
+
 class TriplaneField(nn.Module):
     """The field embedding Phi_G: three learnable planes of R x R texels with C_F channels.
 
@@ -510,15 +541,53 @@ class AlternatingBlock(nn.Module):
 # --------------------------------------------------------------------------------------------------
 
 
+class PlaneUpsample(nn.Module):
+    """One x2 upsampling stage of the decoded planes (LRM's idea; the paper decodes its 32 x 32 planes as they are).
+
+    forward(planes (B, 3, R, R, C) channels last) -> (B, 3, 2R, 2R, C). Each plane is upsampled on its own (the
+    three planes are stacked as a batch of 3B images and share the weights):
+        out = bilinear_x2(p) + PixelShuffle_x2(Conv3x3(SiLU(p)))  with Conv3x3: C -> 4C,
+    a residual around bilinear interpolation whose convolution starts at zero, so an untrained stage is exactly
+    bilinear upsampling and the texels it adds learn the detail that one token per eighth of the cube cannot hold.
+    Bilinear with align_corners=False keeps `sample_triplane`'s texel-centre convention at every resolution.
+    """
+
+    def __init__(self, channels: int):
+        super().__init__()
+        self.conv = nn.Conv2d(channels, 4 * channels, 3, padding=1)
+        nn.init.zeros_(self.conv.weight)
+        nn.init.zeros_(self.conv.bias)
+        self.shuffle = nn.PixelShuffle(2)
+
+    def forward(self, planes: torch.Tensor) -> torch.Tensor:
+        B, P, R, _, C = planes.shape
+        x = planes.reshape(B * P, R, R, C).permute(0, 3, 1, 2)  # (3B, C, R, R)
+        up = F.interpolate(x, scale_factor=2, mode="bilinear", align_corners=False)
+        x = up + self.shuffle(self.conv(F.silu(x)))  # (3B, C, 2R, 2R)
+        return x.permute(0, 2, 3, 1).reshape(B, P, 2 * R, 2 * R, C)
+
+
 class GaussianDecoder(nn.Module):
     """Feature Gaussians from the refined triplane, in the canonical cube [-0.5, 0.5]^3.
 
     Paper, sec. 3.6 "Gaussians Decoder", eq. 3: {mu_k, sigma_k, alpha_k, q_k, c_k, f_k} = MLP_dec(psi_k), with
-    psi_k from eq. 2 at K grid centres x_k. Differences: mu_k is the grid centre plus a bounded offset (not a
-    free position), each attribute goes through a bounded activation, and the colour is a residual around
-    the observed points' mean colour (the paper leaves the activations open). What it returns:
+    psi_k from eq. 2 at K grid centres x_k. The form is kept (planes -> eq. 2's sum of bilinear reads -> an MLP per
+    centre); the differences, each because one token per eighth of the cube cannot hold an object's shape:
+    - Upsampling (LRM): the R x R refined plane tokens, projected to C_F channels, pass through
+      log2(plane_upsample) `PlaneUpsample` stages (8 -> 16 texels by default) before eq. 2 reads them, and the
+      grid is 16^3 (the paper: 32 x 32 planes read as they are, 131,072 Gaussians).
+    - The observation in the planes (`field_from_points`, ConvONet): each observed point's features (its refined
+      token, its fused feature, its colour; a linear map to C_F) are scatter-averaged into the upsampled planes at
+      its predicted canonical position (`project_to_planes`; the NOCS head's output, without its gradient, so the
+      field's losses do not move the NOCS), spread by a 3 x 3 convolution and added. The transformer's planes
+      carry the category and what the tokens exchanged; these texels carry where this instance's surface was seen.
+    - mu_k is the grid centre plus a bounded offset (not a free position), each attribute goes through a bounded
+      activation, and the colour is a residual around the observed points' mean colour (the paper leaves the
+      activations open).
+    Training also gives the field a 3D target from the mesh (losses.shape_losses): the paper supervises it by
+    rendering alone. What it returns:
 
-    forward(plane_tokens: (B, 3, R, R, C)) -> dict of (B, K, .) tensors:
+    forward(plane_tokens: (B, 3, R, R, C), base_colour, points) -> dict of (B, K, .) tensors:
       means (B, K, 3)      grid centre + offset, |offset| <= offset_cells cells per axis (tanh bound)
       quats (B, K, 4)      (w, x, y, z), normalize(raw + (1, 0, 0, 0)): identity at initialisation
       scales (B, K, 3)     linear, cell * (lo + (hi - lo) sigmoid(raw)), with cell the geometric-mean cell side
@@ -539,13 +608,20 @@ class GaussianDecoder(nn.Module):
         super().__init__()
         self.cfg = cfg
         self.to_planes = nn.Sequential(nn.LayerNorm(cfg.width), nn.Linear(cfg.width, cfg.plane_channels))
+        self.upsample = nn.ModuleList(
+            PlaneUpsample(cfg.plane_channels) for _ in range(int(math.log2(cfg.plane_upsample)))
+        )
+        if cfg.field_from_points:  # the observed points' features, projected at their predicted canonical positions
+            CF = cfg.plane_channels
+            self.from_points = nn.Linear(2 * cfg.width + 3, CF)  # [refined token, fused point feature, colour]
+            self.points_context = nn.Conv2d(CF, CF, 3, padding=1)  # spreads the evidence to neighbouring texels
         gx, gy, gz = cfg.gaussian_grid
         axes = [(torch.arange(g) + 0.5) / g - 0.5 for g in (gx, gy, gz)]
         centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).view(-1, 3)  # (K, 3)
         self.register_buffer("centres", centres, persistent=False)
         self.register_buffer("cell", 1.0 / torch.tensor([gx, gy, gz], dtype=torch.float32), persistent=False)
         for name, a in zip("xyz", axes):  # the fixed bilinear weights from texels to the grid, per axis
-            self.register_buffer(f"w{name}", interp_matrix(a, cfg.plane_res), persistent=False)
+            self.register_buffer(f"w{name}", interp_matrix(a, cfg.plane_res * cfg.plane_upsample), persistent=False)
         self.n_feat = cfg.feature_dim if cfg.semantic_features else 0
         self.mlp = mlp([cfg.plane_channels, cfg.decoder_hidden, cfg.decoder_hidden], norm=False)
         self.act = nn.SiLU()
@@ -555,12 +631,24 @@ class GaussianDecoder(nn.Module):
         if self.n_feat:
             nn.init.normal_(self.out.weight[-self.n_feat :], std=0.1)
 
-    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None) -> dict:
+    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None, points=None) -> dict:
         """plane_tokens (B, 3, R, R, C); base_colour (B, 3) in (0, 1) or None: the colour every Gaussian starts from
-        (the observed points' mean colour, Config.colour_from_points), else grey 0.5."""
+        (the observed points' mean colour, Config.colour_from_points), else grey 0.5; points (with
+        `field_from_points`): (xyz (B, N, 3) the points' predicted canonical positions, feats (B, N, 2C + 3))."""
         cfg = self.cfg
         B = plane_tokens.shape[0]
         planes = self.to_planes(plane_tokens)  # (B, 3, R, R, C_F)
+        for up in self.upsample:  # (B, 3, R', R', C_F) -> (B, 3, 2R', 2R', C_F), each plane on its own
+            planes = up(planes)
+        if cfg.field_from_points:
+            if points is None:
+                raise ValueError(
+                    "Config.field_from_points: GaussianDecoder needs points=(xyz, feats) (LEGAU passes them)"
+                )
+            Rf = planes.shape[2]
+            obs = project_to_planes(points[0], self.from_points(points[1]), Rf)  # (B, 3, R', R', C_F)
+            obs = self.points_context(obs.flatten(0, 1).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
+            planes = planes + obs.reshape(planes.shape)
         psi = sample_triplane_grid(planes, (self.wx, self.wy, self.wz)).reshape(B, -1, planes.shape[-1])  # (B, K, C_F)
         raw = self.out(self.act(self.mlp(psi)))  # (B, K, 14 + C_f)
         off, q, s, o, c, f = raw.split([3, 4, 3, 1, 3, self.n_feat], -1)
@@ -674,7 +762,7 @@ class LEGAUTokens:
     """The token sequence that enters the first alternating block, with what the heads reuse (`LEGAU.tokens`)."""
 
     sequence: torch.Tensor  # (B, G*M, C) [plane xy | plane xz | plane yz | local], group embeddings added
-    n_groups: int  # what forward passes to every block as G: len([planes, local]) = 2 with the field, 1 without
+    n_groups: int  # what forward passes to every block as G: [xy, xz, yz, local] = 4 with the field, 1 without
     points: torch.Tensor  # (B, N, 3) the points centred on their centroid and divided by Config.point_scale
     centroid: torch.Tensor  # (B, 3) metres: the translation is predicted relative to it
     point_feats: torch.Tensor  # (B, N, C) fused per-point features (the NOCS head's skip connection)
@@ -821,7 +909,13 @@ class LEGAU(nn.Module):
         ps = self.parameters() if trainable else self.image_encoder.parameters()
         return sum(p.numel() for p in ps if p.requires_grad == trainable)
 
-    def forward(self, batch, image_features: torch.Tensor | None = None, field_grad_scale: float = 1.0) -> LEGAUOutput:
+    def forward(
+        self,
+        batch,
+        image_features: torch.Tensor | None = None,
+        field_grad_scale: float = 1.0,
+        field_rows: int | None = None,
+    ) -> LEGAUOutput:
         """batch: rgb (B, 3, H, W), points (B, N, 3), uv (B, N, 2), category_id (B,), text_emb (B, T, D)
         (checked by `check_batch`); image_features: optional (B, C_img, H', W') encoder output for batch.rgb.
         field_grad_scale: the factor on the gradient that the Gaussian decoder sends back into the shared trunk
@@ -829,7 +923,9 @@ class LEGAU(nn.Module):
         gradient. 1 is the plain multi-task sum, 0 a stop-gradient; training's loss balancing sets it
         (`LossWeights.render_to_trunk`, see losses.py). The learnable planes enter the trunk as tokens, so their
         share of the rendered gradient is scaled with the trunk's.
-        Returns a LEGAUOutput (shapes in its definition)."""
+        field_rows: decode the Gaussians of the first field_rows samples only (None: all B). Training uses it: the
+        decoder is a third of the step at B = 16, and its losses need only a few samples per step.
+        Returns a LEGAUOutput (shapes in its definition; the Gaussians have field_rows rows when it is given)."""
         cfg = self.cfg
         t = self.tokens(batch, image_features)  # the embeddings, assembled into one sequence
         B, R, M = len(t.sequence), cfg.plane_res, cfg.n_local
@@ -855,8 +951,19 @@ class LEGAU(nn.Module):
         )
         if self.field is not None:
             out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
+        if self.field is not None and field_rows != 0:
             base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
-            for k, v in self.gaussians(scale_grad(out.plane_tokens, field_grad_scale), base).items():
+            rows = slice(0, B if field_rows is None else field_rows)
+            planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
+            out.extras["base_colour"] = base  # (B, 3) or None: what the decoder's colours are residuals around
+            pts = None
+            if cfg.field_from_points:  # where the points sit in the canonical frame: the NOCS, without its gradient
+                xyz = nocs.detach() - 0.5
+                feats = torch.cat([point_tokens, point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
+                pts = (xyz, feats)
+                out.extras["field_points"] = pts
+                pts = (xyz[rows], scale_grad(feats[rows], field_grad_scale))
+            for k, v in self.gaussians(planes, None if base is None else base[rows], pts).items():
                 setattr(out, k, v)
         return out
 
@@ -886,9 +993,9 @@ class LEGAU(nn.Module):
 
         # token sequence: [plane xy | plane xz | plane yz | local], each group M tokens
         groups = [local + self.group_embed[3]]
-        if self.field is not None:
+        if self.field is not None:  # each plane is a group of its own: local attention runs within xy, xz, yz, local
             planes = self.field.tokens(B).view(B, 3, M, -1) + self.group_embed[:3, None]
-            groups.insert(0, planes.flatten(1, 2))
+            groups = [*planes.unbind(1), *groups]
         x = torch.cat(groups, 1)  # (B, G*M, C)
         text_tokens, text_vec = self.text(batch.text_emb) if self.text is not None else (None, None)
         return LEGAUTokens(

@@ -516,8 +516,9 @@ def canonical_cameras(n: int = 2, res: int = 64, distance: float = 2.0):
 
 
 @torch.no_grad()
-def render_prediction(pred: Prediction, viewmats, Ks, res: int) -> np.ndarray:
-    """(V, res, res, 3) renders of the predicted Gaussians (black background) from the given canonical views."""
+def render_prediction(pred: Prediction, viewmats, Ks, res: int, depth: bool = False):
+    """(V, res, res, 3) renders of the predicted Gaussians (black background) from the given canonical views; with
+    depth=True also their expected depth and alpha, (V, res, res) each: (rgb, depth, alpha)."""
     from .splat import rasterize
 
     if pred.gaussians is None:
@@ -527,7 +528,8 @@ def render_prediction(pred: Prediction, viewmats, Ks, res: int) -> np.ndarray:
     rep = lambda x: x[None].expand(V, *x.shape)  # noqa: E731
     r = rasterize(rep(g["means"]), rep(g["quats"]), rep(g["scales"]), rep(g["opacities"]), rep(g["colors"]),
                   torch.as_tensor(viewmats, dtype=torch.float32), torch.as_tensor(Ks, dtype=torch.float32), res, res)  # fmt: skip
-    return r.color.clamp(0, 1).numpy()
+    rgb = r.color.clamp(0, 1).numpy()
+    return (rgb, r.depth.numpy(), r.alpha.numpy()) if depth else rgb
 
 
 def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views=None, title: str = "",
@@ -538,7 +540,10 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
     nocs_map: the predicted NOCS of the crop's pixels (H, W, 3), NaN elsewhere (`dense_nocs`); without it the
     panel shows the NOCS at pred's N points only, and says so. truth: optional {"R", "t", "size", "nocs"
     (H, W, 3) map (NaN off the object) or (N, 3) at pred's points}; views: optional (viewmats (2, 4, 4),
-    Ks (2, 3, 3), true images (2, h, w, 3) or None, res). Returns a bare matplotlib Figure (no pyplot).
+    Ks (2, 3, 3), true images (2, h, w, 3) or None, res[, true depths (2, h, w) canonical units, 0 off the
+    object]). With the true depths a second row shows, per view, the true depth, the Gaussians' expected depth
+    where their alpha > 0.5 (one colour scale) and |difference| inside the true mask. Returns a bare matplotlib
+    Figure (no pyplot).
     """
     from matplotlib.figure import Figure
 
@@ -554,8 +559,10 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
         + (2 if has_g else 0)
         + (2 if has_g and views and views[2] is not None else 0)
     )
-    fig = Figure(figsize=(1.9 * n_cols, 2.3))
-    axes = fig.subplots(1, n_cols)
+    true_depth = views[4] if has_g and views and len(views) > 4 else None
+    fig = Figure(figsize=(1.9 * n_cols, 2.3 if true_depth is None else 4.4))
+    grid = fig.subplots(1 if true_depth is None else 2, n_cols, squeeze=False)
+    axes = grid[0]
     axes[0].imshow(rgb, interpolation="nearest")
     axes[0].set_title("input crop", fontsize=8)
     axes[0].axis("off")
@@ -582,8 +589,8 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
         _show_nocs(axes[k], nocs, name)
         k += 1
     if has_g:
-        vm, Ks, true_imgs, res = views if views else (*canonical_cameras(2, 64), None, 64)
-        imgs = render_prediction(pred, vm, Ks, res)
+        vm, Ks, true_imgs, res = views[:4] if views else (*canonical_cameras(2, 64), None, 64)
+        imgs, depth, alpha = render_prediction(pred, vm, Ks, res, depth=True)
         for v in range(2):
             if true_imgs is not None:
                 axes[k].imshow(np.asarray(true_imgs[v]), interpolation="nearest")
@@ -594,10 +601,33 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
             axes[k].set_title(f"Gaussians, view {v}", fontsize=8)
             axes[k].axis("off")
             k += 1
+    if true_depth is not None:
+        _depth_row(grid[1], np.asarray(true_depth), depth, alpha)
     if title:
         fig.suptitle(title, fontsize=9)
     fig.tight_layout()
     return fig
+
+
+def _depth_row(axes, true_depth, depth, alpha) -> None:
+    """Per view: true depth, the field's expected depth (alpha > 0.5), |difference| in the true mask (canonical
+    units, object diagonal 1); the first two share one colour scale; unused axes are hidden."""
+    k = 0
+    for v in range(len(true_depth)):
+        mask = true_depth[v] > 0
+        shown = np.where(alpha[v] > 0.5, depth[v], np.nan)
+        lo, hi = np.nanmin(true_depth[v][mask]), np.nanmax(true_depth[v][mask])
+        err = np.where(mask & (alpha[v] > 0.5), np.abs(depth[v] - true_depth[v]), np.nan)
+        for title, img, kw in ((f"true depth, view {v}", np.where(mask, true_depth[v], np.nan), dict(vmin=lo, vmax=hi)),
+                               (f"field's depth, view {v}", shown, dict(vmin=lo, vmax=hi)),
+                               (f"|error|, mean {np.nanmean(err):.3f}", err, dict(vmin=0, vmax=0.1, cmap="magma"))):  # fmt: skip
+            im = axes[k].imshow(img, interpolation="nearest", **kw)
+            axes[k].set_title(title, fontsize=8)
+            axes[k].axis("off")
+            k += 1
+        axes[k - 1].figure.colorbar(im, ax=axes[k - 1], fraction=0.046, pad=0.02)
+    for ax in axes[k:]:
+        ax.axis("off")
 
 
 def save_figure(fig, path) -> None:

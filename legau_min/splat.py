@@ -80,6 +80,23 @@ def thresholds() -> Thresholds:
     return Thresholds(ALPHA_MIN, ALPHA_MAX, T_MIN, DEPTH_SLABS)
 
 
+def drop_transparent(opacities: torch.Tensor, *attrs: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """The Gaussians that can show, before a splat: the same image for less work (3DGS prunes them too).
+
+    opacities (B, K) and any per-Gaussian attributes (B, K, ...) -> the same tensors cut to (B, K', ...), where
+    K' is the largest count, over the batch, of Gaussians with opacity >= ALPHA_MIN, each row keeping its K' most
+    opaque. A Gaussian below ALPHA_MIN has alpha < ALPHA_MIN at every pixel (alpha <= opacity), so the rasterizer
+    skips it everywhere: the image and every gradient are unchanged (tested), and a field whose 3D term has made
+    most of its grid transparent splats only its surface.
+    """
+    n = max(1, int((opacities.detach() >= ALPHA_MIN).sum(1).max()))
+    if n >= opacities.shape[1]:
+        return (opacities, *attrs)
+    idx = opacities.detach().topk(n, dim=1, sorted=False).indices  # (B, K')
+    take = lambda x: x.gather(1, idx.view(*idx.shape, *(1,) * (x.ndim - 2)).expand(-1, -1, *x.shape[2:]))  # noqa: E731
+    return tuple(take(x) for x in (opacities, *attrs))
+
+
 class RasterOutput(NamedTuple):
     """What `rasterize` returns; batched calls add a leading (B,) to every field."""
 

@@ -47,7 +47,7 @@ import os
 import signal
 import sys
 import time
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -67,7 +67,7 @@ from .devices import add_device_arg, module_device
 from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
 from .files import atomic_write, folder_lock
 from .losses import (
-    RENDERED_TERMS,
+    FIELD_TERMS,
     LossWeights,
     depth_loss,
     feature_loss,
@@ -75,11 +75,13 @@ from .losses import (
     nocs_loss,
     pose_losses,
     rgb_losses,
+    shape_losses,
     silhouette_loss,
     term_factors,
     total_loss,
 )
-from .model import LEGAU, Config
+from .model import LEGAU, Config, scale_grad
+from .splat import drop_transparent
 from .splat_gsplat import BACKENDS, check_backend
 
 # --------------------------------------------------------------------------------------------------
@@ -107,6 +109,7 @@ class TrainConfig:
     threads: int = 1  # torch intra-op threads (on a loaded 2-core machine 1 is often faster than 2)
     render_objects: int = 4  # samples of each batch whose Gaussians are splatted (0 = no rendered losses)
     render_views: int = 2  # supervision views rendered per splatted sample
+    field_samples: int = 8  # samples of each batch whose Gaussians are decoded (3D terms; the splatted ones among them)
     val_every: int = 250  # validate on held-out instances every this many steps (0 = only at the end)
     val_samples: int = 240  # held-out samples per validation (evenly spaced over the val split)
     log_every: int = 10  # write a JSON line (and refresh the bar) every this many steps
@@ -265,6 +268,14 @@ def step_choices(step: int, tc: TrainConfig, n_samples: int, n_views: int) -> tu
     return idx, np.stack(views) if S else np.zeros((0, Vr), np.int64)
 
 
+def field_count(tc: TrainConfig, batch: int, rendered: int) -> int:
+    """How many of a step's `batch` samples have their Gaussians decoded: the `rendered` ones and as many more as
+    make `field_samples` (the 3D terms use them all); 0 when neither the rendered nor the 3D terms are on."""
+    if rendered == 0 and tc.field_samples == 0:
+        return 0
+    return max(rendered, min(tc.field_samples, batch))
+
+
 def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels: str = "rgb+feat",
                      detach_feature_geometry: bool = False, backend: str = "torch"):  # fmt: skip
     """Splat the canonical Gaussians of batch rows `rows` (S,) from S x Vr views in one batched call.
@@ -281,15 +292,18 @@ def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels:
 
     S, Vr = viewmats.shape[:2]
 
-    def rep(x):  # (B, K, ...) -> rows, repeated per view: (S * Vr, K, ...)
-        x = x[rows]
+    has_feat = out.features is not None and channels == "rgb+feat"
+    attrs = [out.means, out.quats, out.scales, out.colors] + ([out.features] if has_feat else [])
+    opac, *attrs = drop_transparent(out.opacities[rows], *(x[rows] for x in attrs))  # the same image, less work
+    means, quats, scales, colors, *features = attrs
+
+    def rep(x):  # (S, K', ...) -> repeated per view: (S * Vr, K', ...)
         return x[:, None].expand(S, Vr, *x.shape[1:]).reshape(S * Vr, *x.shape[1:])
 
-    geom = [rep(out.means), rep(out.quats), rep(out.scales), rep(out.opacities)]
-    cols = rep(out.colors)
-    has_feat = out.features is not None and channels == "rgb+feat"
+    geom = [rep(means), rep(quats), rep(scales), rep(opac)]
+    cols = rep(colors)
     if has_feat and not detach_feature_geometry:
-        cols = torch.cat([cols, rep(out.features)], -1)
+        cols = torch.cat([cols, rep(features[0])], -1)
     vm, K = viewmats.reshape(S * Vr, 4, 4), Ks.reshape(S * Vr, 3, 3)
     r = rasterize(*geom, cols, vm, K, width, height)
 
@@ -300,7 +314,7 @@ def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels:
     res = {"rgb": color[:, :, :3], "depth": img(r.depth[..., None]), "alpha": img(r.alpha[..., None])}
     if has_feat:
         if detach_feature_geometry:
-            rf = rasterize(*features_geometry(*geom, grad_to_geometry=False), rep(out.features), vm, K, width, height)
+            rf = rasterize(*features_geometry(*geom, grad_to_geometry=False), rep(features[0]), vm, K, width, height)
             res["feat"] = img(rf.color)
         else:
             res["feat"] = color[:, :, 3:]
@@ -308,14 +322,24 @@ def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels:
 
 
 def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings: dict | None = None,
-               stats: dict | None = None) -> dict:  # fmt: skip
-    """All loss terms of one batch: forward, the NOCS and pose losses on every sample, then the rendered
-    losses on the first len(views) samples, from the views `views` (S, Vr). Returns {term: scalar}.
+               stats: dict | None = None, n_field: int | None = None) -> dict:  # fmt: skip
+    """All loss terms of one batch: forward, the NOCS and pose losses on every sample, the field's 3D terms on the
+    first n_field samples (None: `field_count`), then the rendered losses on the first len(views) samples, from
+    the views `views` (S, Vr). Returns {term: scalar}.
     timings (optional): gets 'forward' and 'render' seconds added. stats (optional): gets 'opaque_min', the
     fewest Gaussians with opacity >= 0.5 in any sample of the batch (-1 without a field), to detect a collapse.
-    The rendered terms' gradient reaches the shared trunk scaled by `tc.weights.render_to_trunk`."""
+    The rendered terms' gradient reaches the shared trunk scaled by `tc.weights.render_to_trunk`, the 3D terms'
+    by `tc.weights.shape_to_trunk`: when the two differ, the splatted samples' Gaussians are decoded a second time
+    from the same refined planes (the same values) behind the rendering factor (the decoder itself gets each
+    term's full gradient either way)."""
     t0 = time.perf_counter()
-    out = model(b, image_features=feats, field_grad_scale=tc.weights.render_to_trunk)
+    w = tc.weights
+    if n_field is None:
+        n_field = field_count(tc, len(b), len(views))  # the splatted samples are among the decoded ones
+    shape_on = n_field > 0 and b.surface is not None and (w.occupancy > 0 or w.anchor > 0)
+    split = shape_on and w.shape_to_trunk != w.render_to_trunk
+    scale = w.shape_to_trunk if shape_on else w.render_to_trunk
+    out = model(b, image_features=feats, field_grad_scale=scale, field_rows=n_field)
     t1 = time.perf_counter()
     terms = {
         "nocs": nocs_loss(out.nocs, b.nocs, b.sym, beta=tc.weights.nocs_beta),
@@ -324,8 +348,17 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
     }
     if stats is not None:
         stats["opaque_min"] = -1 if out.opacities is None else int((out.opacities.detach() >= 0.5).sum(1).min())
+    if shape_on and out.means is not None:
+        grid = distributed.unwrap(model).cfg.gaussian_grid
+        terms.update(shape_losses(out.means, out.opacities, b.surface[:n_field], grid))
     S = len(views)
     if S and out.means is not None:
+        if split:  # the splatted samples again, behind the rendering factor
+            base = out.extras["base_colour"]
+            planes = scale_grad(out.plane_tokens[:S], w.render_to_trunk)
+            pts = out.extras.get("field_points")
+            pts = None if pts is None else (pts[0][:S], scale_grad(pts[1][:S], w.render_to_trunk))
+            out = replace(out, **distributed.unwrap(model).gaussians(planes, None if base is None else base[:S], pts))
         rows = torch.arange(S, device=b.sup_rgb.device)
         v = torch.as_tensor(views, device=rows.device)
         h, w = b.sup_rgb.shape[-2:]
@@ -394,13 +427,15 @@ def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings:
     t0 = time.perf_counter()
     ranks, device = distributed.ranks_of(model), module_device(model)
     idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
-    idx, views = distributed.shard_step(idx, views, ranks)
+    n_field, n_rendered = field_count(tc, len(idx), len(views)), len(views)
+    idx, views = distributed.shard_step(idx, views, ranks, n_field)
+    n_field = len(views) + (n_field - n_rendered) // ranks.world  # this rank's decoded samples
     b, feats, targets = data.batch(idx)
     b, feats, targets = b.to(device), feats.to(device), targets.to(device)
     t1 = time.perf_counter()
     stats = {}
     with distributed.sharded_means(ranks):
-        terms = loss_terms(model, b, feats, targets, views, tc, timings, stats)
+        terms = loss_terms(model, b, feats, targets, views, tc, timings, stats, n_field)
     total, _ = total_loss(terms, tc.weights)
     t2 = time.perf_counter()
     opt.zero_grad(set_to_none=True)
@@ -621,7 +656,9 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, 
         log_path.unlink()
     # DDP's reducer waits for every trainable parameter's gradient; without rendered losses the Gaussian
     # decoder gets none, so under DDP it is frozen (distributed.wrap), as one process leaves it
-    net = distributed.wrap(model, ranks, device, unused=FIELD_MODULES if tc.render_objects == 0 else ())
+    net = distributed.wrap(
+        model, ranks, device, unused=FIELD_MODULES if field_count(tc, tc.batch_size, tc.render_objects) == 0 else ()
+    )
     log(f"model {tc.config}: {model.num_params() / 1e6:.3f} M trainable parameters; {tc.threads} thread(s)")
     model.train()
 
@@ -742,6 +779,8 @@ def _add_train_args(ap, d: TrainConfig, bench: bool = False):
                     help="samples per batch splatted for the rendered losses (default %(default)s)")  # fmt: skip
     ap.add_argument("--render-views", type=int, default=d.render_views,
                     help="supervision views per splatted sample (default %(default)s)")  # fmt: skip
+    ap.add_argument("--field-samples", type=int, default=d.field_samples,
+                    help="samples per batch whose Gaussians are decoded for the 3D terms (default %(default)s)")  # fmt: skip
     ap.add_argument("--model", default="{}", help="JSON overrides of the preset, e.g. '{\"width\": 96}'")
     ap.add_argument("--paper-weights", action="store_true",
                     help="the paper's loss weights and plain sum (LossWeights.paper()) with one global clip")  # fmt: skip
@@ -763,7 +802,7 @@ def _json_arg(text: str, flag: str, what: str) -> dict:
 
 def _tc_from_args(a, **kw) -> TrainConfig:
     for option, least in (("steps", 1), ("batch_size", 1), ("warmup", 0), ("threads", 1), ("render_objects", 0),
-                          ("render_views", 1)):  # fmt: skip
+                          ("render_views", 1), ("field_samples", 0)):  # fmt: skip
         check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
     overrides = _json_arg(a.model, "--model", "Config")
     w = _json_arg(a.weights, "--weights", "LossWeights")
@@ -773,7 +812,7 @@ def _tc_from_args(a, **kw) -> TrainConfig:
     weights = LossWeights.paper(**w) if a.paper_weights else LossWeights(**w)
     return TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
                        lr=a.lr, warmup=a.warmup, seed=a.seed, threads=a.threads, render_objects=a.render_objects,
-                       render_views=a.render_views, model=overrides, weights=weights,
+                       render_views=a.render_views, field_samples=a.field_samples, model=overrides, weights=weights,
                        clip_per_branch=not a.paper_weights, device=a.device, splat_backend=a.splat_backend,
                        **kw)  # fmt: skip
 
@@ -848,8 +887,8 @@ def grad_shares(model: LEGAU, data: TrainData, tc: TrainConfig, steps=range(5)) 
         dev = module_device(model)
         b, feats, targets = b.to(dev), feats.to(dev), targets.to(dev)
         terms = loss_terms(model, b, feats, targets, views, tc)
-        pose = sum(factors[k] * v for k, v in terms.items() if k not in RENDERED_TERMS)
-        render = [factors[k] * v for k, v in terms.items() if k in RENDERED_TERMS]
+        pose = sum(factors[k] * v for k, v in terms.items() if k not in FIELD_TERMS)
+        render = [factors[k] * v for k, v in terms.items() if k in FIELD_TERMS]
         for k, v in terms.items():
             acc["loss"].setdefault(k, []).append(float(factors[k] * v.detach()))
             acc["grad"].setdefault(k, []).append(norm(factors[k] * v)[1])

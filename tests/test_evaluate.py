@@ -148,6 +148,23 @@ def test_silhouette_iou_and_psnr_match_numpy_loops():
     assert iou[1] == 1.0 and iou[2] == 0.0 and psnr[3] == pytest.approx(100.0)
 
 
+def test_masked_depth_error_matches_a_loop():
+    """The mean |depth - true depth| over the pixels in the true mask with alpha > 0.5, per view, by a loop; NaN
+    where no pixel is in both."""
+    from legau_min.evaluate import masked_depth_error
+
+    rng = np.random.default_rng(4)
+    V, h, w = 4, 5, 6
+    depth, true = rng.uniform(1, 2, (V, h, w)), rng.uniform(1, 2, (V, h, w))
+    alpha, mask = rng.uniform(0, 1, (V, h, w)), rng.uniform(size=(V, h, w)) < 0.5
+    alpha[2] = 0.3  # nothing rendered in view 2
+    err = masked_depth_error(*(torch.tensor(x) for x in (depth, true, alpha, mask))).numpy()
+    for v in range(V):
+        vals = [abs(depth[v, i, j] - true[v, i, j]) for i in range(h) for j in range(w)
+                if mask[v, i, j] and alpha[v, i, j] > 0.5]  # fmt: skip
+        assert (np.isnan(err[v]) and not vals) if v == 2 else err[v] == pytest.approx(np.mean(vals))
+
+
 def _hand_psnr(img, true, mask):
     """PSNR over the mask's pixels x 3 channels of (3, h, w) images, numpy."""
     return 10 * np.log10(1 / np.mean((img - true)[:, mask] ** 2))

@@ -360,3 +360,46 @@ def test_nocs_error_ignores_rotation_about_y_only_for_symmetric_samples():
     torch.testing.assert_close(err[1], (spun[1] - gt[1]).abs().mean(-1))
     # the NOCS loss is the Smooth-L1 of the same residual: zero for the spun symmetric sample too
     assert float(L.nocs_loss(spun[:1], gt[:1], ["y-cone"])) < 1e-9
+
+
+# --- the field's 3D terms ---
+
+
+def test_surface_cells_by_a_loop_over_the_points():
+    """The shell and its centroids, against a plain Python loop that files each point into its cell."""
+    g = torch.Generator().manual_seed(0)
+    grid = (3, 4, 5)
+    pts = torch.rand(2, 200, 3, generator=g, dtype=torch.float64) - 0.5
+    pts[0, :3] = torch.tensor([[-0.5, -0.5, -0.5], [0.5, 0.5, 0.5], [0.4999, -0.25, 0.0]], dtype=torch.float64)
+    occ, cen = L.surface_cells(pts, grid)
+    for b in range(2):
+        cells: dict = {}
+        for p in pts[b].tolist():
+            ijk = tuple(min(int((c + 0.5) * n), n - 1) for c, n in zip(p, grid))
+            cells.setdefault(ijk, []).append(p)
+        for ix in range(grid[0]):
+            for iy in range(grid[1]):
+                for iz in range(grid[2]):
+                    k = (ix * grid[1] + iy) * grid[2] + iz
+                    if (ix, iy, iz) in cells:
+                        assert occ[b, k]
+                        assert torch.allclose(cen[b, k], torch.tensor(cells[(ix, iy, iz)], dtype=torch.float64).mean(0))
+                    else:
+                        centre = [((i + 0.5) / n - 0.5) for i, n in zip((ix, iy, iz), grid)]
+                        assert not occ[b, k] and torch.allclose(cen[b, k], torch.tensor(centre, dtype=torch.float64))
+
+
+def test_shape_losses_closed_form():
+    """Opacity a on the shell and c elsewhere gives the balanced BCE -(log a + log(1 - c)) / 2; means on the
+    centroids give anchor 0, and moving every shell mean by d along x gives |d|."""
+    grid = (4, 4, 4)
+    g = torch.Generator().manual_seed(1)
+    surf = torch.rand(1, 300, 3, generator=g) * 0.6 - 0.3
+    occ, cen = L.surface_cells(surf, grid)
+    a, c = 0.8, 0.1
+    opac = torch.where(occ, torch.tensor(a), torch.tensor(c))
+    r = L.shape_losses(cen, opac, surf, grid)
+    assert float(r["occupancy"]) == pytest.approx(-(math.log(a) + math.log(1 - c)) / 2, rel=1e-5)
+    assert float(r["anchor"]) == pytest.approx(0.0, abs=1e-7)
+    r = L.shape_losses(cen + torch.tensor([0.01, 0.0, 0.0]), opac, surf, grid)
+    assert float(r["anchor"]) == pytest.approx(0.01, rel=1e-4)

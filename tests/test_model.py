@@ -454,14 +454,31 @@ def test_tokens_are_the_sequence_forward_refines(tiny):
     assert torch.allclose(t.centroid, b.points.mean(1)) and torch.allclose(t.interp.sum(-1), torch.ones(2, 1024))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="forward passes n_groups = len([planes, local]) = 2, so local attention runs within [xy, xz] and "
-    "[yz, local], not within each of the 4 groups that the docstrings and notebook 04 describe; fixing it changes "
-    "what the shipped checkpoints were trained with, so it waits for a retrain",
-)
 def test_local_attention_runs_within_each_of_the_four_groups(tiny):
-    assert tiny.tokens(make_batch(2)).n_groups == 4
+    """The paper's local step: xy, xz, yz and the local tokens each attend only among themselves. Checked on the
+    first block as forward runs it (with `tokens().n_groups`), its global attention and MLP switched off (their
+    LayerScales zeroed): perturbing one group's tokens then moves that group's outputs and leaves every other
+    group's bit-for-bit unchanged."""
+    import copy
+
+    b = make_batch(2)
+    M = tiny.cfg.n_local
+    with torch.no_grad():
+        t = tiny.tokens(b)
+        assert t.n_groups == 4
+        blk = copy.deepcopy(tiny.blocks[0])
+        blk.ls_global.zero_()
+        blk.ls_mlp.zero_()
+        x = t.sequence
+        ref = blk(x, t.n_groups, t.text_tokens, t.text_vec)
+        assert (ref - x).abs().max() > 1e-5  # the local branch does act
+        for g in range(4):
+            y = x.clone()
+            y[:, g * M : (g + 1) * M] += torch.randn_like(y[:, g * M : (g + 1) * M])
+            d = (blk(y, t.n_groups, t.text_tokens, t.text_vec) - ref).abs()
+            for h in range(4):
+                moved = float(d[:, h * M : (h + 1) * M].max())
+                assert (moved > 1e-4) if h == g else (moved == 0), (g, h, moved)
 
 
 def tiny_img(model, b):
@@ -509,6 +526,69 @@ def test_bad_config_is_rejected():
         Config(plane_res=40)
     with pytest.raises(ValueError, match="mean_sizes"):
         LEGAU(Config.tiny(mean_sizes=[[0.1, 0.1, 0.1]], image_encoder="random"))
+    with pytest.raises(ValueError, match="plane_upsample must be 1, 2, 4 or 8"):
+        Config(plane_upsample=3)
+    with pytest.raises(ValueError, match="finer than two Gaussians per decoded texel"):
+        Config(plane_upsample=1, gaussian_grid=(17, 16, 16))  # 8 texels x 1: at most 16 per axis
+    Config(plane_upsample=1, gaussian_grid=(16, 16, 16))  # the limit itself is allowed
+
+
+def test_untrained_plane_upsample_is_bilinear_interpolation_at_texel_centres():
+    """A fresh PlaneUpsample (zero-initialised convolution) is exactly bilinear upsampling: a plane that is linear in
+    (u, v) stays that linear function at the new texel centres (i + 0.5) / 2R - 0.5 (inside the outer half-texel,
+    where border padding holds the edge value), and the decoder then reads its planes at 2R x 2R texels."""
+    from legau_min.model import PlaneUpsample
+
+    R, C = 4, 3
+    c = (torch.arange(R, dtype=torch.float64) + 0.5) / R - 0.5
+    vv, uu = torch.meshgrid(c, c, indexing="ij")
+    plane = torch.stack([uu, vv, 2 * uu - 3 * vv + 1], -1)  # (R, R, 3) linear in (u, v): [row j (v), col i (u)]
+    up = PlaneUpsample(C).double()
+    out = up(plane.expand(1, 3, R, R, C))  # (1, 3, 2R, 2R, C)
+    c2 = (torch.arange(2 * R, dtype=torch.float64) + 0.5) / (2 * R) - 0.5
+    v2, u2 = torch.meshgrid(c2, c2, indexing="ij")
+    inner = slice(1, 2 * R - 1)  # the outermost new texels lie beyond the old centres: held at the edge
+    want = torch.stack([u2, v2, 2 * u2 - 3 * v2 + 1], -1)
+    assert out.shape == (1, 3, 2 * R, 2 * R, C)
+    assert torch.allclose(out[0, 1, inner, inner], want[inner, inner], atol=1e-12)
+    m = LEGAU(make_cfg(plane_upsample=2))
+    assert m.gaussians.wx.shape == (m.cfg.gaussian_grid[0], 2 * m.cfg.plane_res)
+
+
+def test_project_to_planes_is_a_scatter_mean_by_a_loop_and_reads_back_where_sample_triplane_reads():
+    """Each texel holds the mean of the points that fall in it (a loop over the points), on the texel layout that
+    sample_triplane reads: a constant feature projected alone into each plane is read back at the point itself."""
+    from legau_min.model import PLANE_AXES, project_to_planes
+
+    g = torch.Generator().manual_seed(2)
+    B, N, D, R = 2, 50, 3, 4
+    xyz = torch.rand(B, N, 3, generator=g, dtype=torch.float64) - 0.5
+    f = torch.randn(B, N, D, generator=g, dtype=torch.float64)
+    P = project_to_planes(xyz, f, R)
+    for b in range(B):
+        for p, (a, c) in enumerate(PLANE_AXES):
+            acc: dict = {}
+            for n in range(N):
+                i, j = (min(int((xyz[b, n, ax] + 0.5) * R), R - 1) for ax in (a, c))
+                acc.setdefault((j, i), []).append(f[b, n])
+            for j in range(R):
+                for i in range(R):
+                    want = torch.stack(acc[(j, i)]).mean(0) if (j, i) in acc else torch.zeros(D, dtype=f.dtype)
+                    assert torch.allclose(P[b, p, j, i], want)
+    one = torch.tensor([[[0.2, -0.4, 0.0]]], dtype=torch.float64)  # at a texel centre of R = 5 on every axis
+    P1 = project_to_planes(one, torch.ones(1, 1, 1, dtype=torch.float64), 5)  # (1, 3, 5, 5, 1)
+    read = sample_triplane(P1.permute(0, 1, 4, 2, 3), one)  # the three planes' values at the point, summed
+    assert torch.allclose(read, torch.full((1, 1, 1), 3.0, dtype=torch.float64))
+
+
+def test_field_rows_decodes_the_first_rows_only(tiny):
+    """forward(field_rows=k) gives the first k samples' Gaussians, equal to those of the full decode; 0 decodes none."""
+    b = make_batch(3)
+    with torch.no_grad():
+        full, part, none = tiny(b), tiny(b, field_rows=2), tiny(b, field_rows=0)
+    assert part.means.shape[0] == 2 and torch.equal(part.means, full.means[:2])
+    assert torch.equal(part.opacities, full.opacities[:2]) and torch.equal(part.nocs, full.nocs)
+    assert none.means is None and none.plane_tokens is not None
 
 
 def test_gaussians_render_and_train_through_the_splatter(tiny):

@@ -501,3 +501,28 @@ def test_ply_extra_channels_and_errors(tmp_path):
     bad.write_bytes(b"not a ply file")
     with pytest.raises(ValueError, match="ply"):
         load_ply(bad)
+
+
+def test_dropping_transparent_gaussians_changes_no_pixel_and_no_gradient():
+    """drop_transparent keeps the Gaussians with opacity >= 1/255: the image and every gradient equal the full splat's
+    (a Gaussian below 1/255 has alpha below it at every pixel, so the rasterizer skips it), and the dropped ones are
+    exactly those below the threshold (row 0 keeps its 50 visible ones, row 1 all it has, here 80)."""
+    means, quats, scales, opac, colors, viewmat, K = random_scene(5, N=120)
+    opac = opac.clone()
+    opac[50:] = torch.linspace(0.0, 0.9 / 255, 70, dtype=opac.dtype)  # row 0: 50 visible, 70 never show
+    rows = [opac, opac.clone()]
+    rows[1][:80] = 0.5  # row 1: 80 visible
+    O = torch.stack(rows).requires_grad_()
+    M, Q, S, C = (x.expand(2, *x.shape).clone().requires_grad_() for x in (means, quats, scales, colors))
+    kept = splat.drop_transparent(O, M, Q, S, C)
+    assert kept[0].shape == (2, 80) and int((kept[0][0] >= splat.ALPHA_MIN).sum()) == 50
+    full = [rasterize(M[i], Q[i], S[i], O[i], C[i], viewmat, K, 37, 23) for i in range(2)]
+    cut = [rasterize(kept[1][i], kept[2][i], kept[3][i], kept[0][i], kept[4][i], viewmat, K, 37, 23) for i in range(2)]
+    for a, b in zip(full, cut):
+        assert torch.allclose(a.color, b.color, atol=1e-12) and torch.allclose(a.alpha, b.alpha, atol=1e-12)
+        assert torch.allclose(a.depth, b.depth, atol=1e-12)
+    loss = lambda outs: sum((o.color * torch.arange(3.0, dtype=o.color.dtype)).sum() + o.depth.sum() for o in outs)  # noqa: E731
+    g_full = torch.autograd.grad(loss(full), (O, M, Q, S, C))
+    g_cut = torch.autograd.grad(loss(cut), (O, M, Q, S, C))
+    for a, b in zip(g_full, g_cut):
+        assert torch.allclose(a, b, atol=1e-10)

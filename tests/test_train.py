@@ -121,7 +121,19 @@ def test_loss_terms_all_present_finite_and_reach_the_field(tmp_path, enc, data):
     idx, views = step_choices(0, tc, len(data), 8)
     b, feats, targets = data.batch(idx)
     terms = loss_terms(model, b, feats, targets, views, tc)
-    assert set(terms) == {"nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask"}
+    assert set(terms) == {
+        "nocs",
+        "rot",
+        "trans",
+        "size",
+        "rgb_l1",
+        "rgb_ssim",
+        "depth",
+        "feature",
+        "mask",
+        "occupancy",
+        "anchor",
+    }
     assert all(torch.isfinite(v) for v in terms.values())
     # the rendered terms alone must move the Gaussian decoder and the planes (the field)
     (terms["rgb_l1"] + terms["depth"]).backward()
@@ -190,6 +202,15 @@ def test_checkpoint_round_trip_and_errors(tmp_path, enc):
     torch.save(blob, tmp_path / "v.pt")
     with pytest.raises(RuntimeError, match="version"):
         load_checkpoint(tmp_path / "v.pt")
+    # a file from before the four groups and the upsampled field: one line naming its version and the retraining
+    blob["version"] = 2
+    del blob["model_config"]["plane_upsample"]
+    torch.save(blob, tmp_path / "v2.pt")
+    with pytest.raises(RuntimeError) as e:
+        load_checkpoint(tmp_path / "v2.pt")
+    msg = str(e.value)
+    assert "\n" not in msg and "file version 2; this code reads version 3" in msg
+    assert "python -m legau_min train --config small" in msg
     # another config than the one asked for
     with pytest.raises(ValueError, match="width"):
         load_checkpoint(p, expect_config=replace(Config.tiny(feature_dim=16), width=64))
