@@ -411,9 +411,10 @@ class LossWeights:
     `LossWeights.paper()` gives the paper's (section "Implementation Details"; GUIDE section 1).
 
     total = nocs L_nocs + pose (L_rot + L_trans + L_size) + rgb (L_rgb_l1 + ssim L_rgb_ssim)
-            + depth L_depth + feature L_feature + mask L_mask,
+            + depth L_depth + feature L_feature + mask L_mask + occupancy L_occupancy + anchor L_anchor,
     and the gradient of the rendered terms (rgb, depth, feature, mask) that reaches the shared trunk is multiplied
-    by `render_to_trunk` (the Gaussian decoder itself gets all of it; see model.scale_grad).
+    by `render_to_trunk`, that of the 3D terms (occupancy, anchor: `shape_losses`) by `shape_to_trunk` (the
+    Gaussian decoder itself gets all of both; see model.scale_grad).
 
     Why not the paper's plain sum: at this scale the weighted SSIM term was 86 % of the total loss and its gradient
     in the shared trunk about 20 times that of rotation + NOCS (`bench-train --grad-shares`), so the trunk
@@ -422,7 +423,10 @@ class LossWeights:
     the trunk's share leaves the decoder's learning untouched (Adam normalises its step) and sets the trunk's
     mixture directly. The factor was chosen from the measured trunk shares (bench-train --grad-shares) and short
     runs compared on the val split (README). The depth weight is raised from 0.02 (at which nothing pulled the
-    Gaussians onto the surface) and the silhouette term is new (it stops the field's collapse).
+    Gaussians onto the surface) and the silhouette term is new (it stops the field's collapse). The 3D terms are
+    new too: eight 32 px views leave the shape under-determined, and with them the val Chamfer-L1 of the field
+    halved at equal steps (README, "The field"); sending their gradient into the trunk at 0.1 instead of 0.01
+    made pose and shape worse, so both factors are 0.01.
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
@@ -443,7 +447,7 @@ class LossWeights:
     @classmethod
     def paper(cls, **kw) -> LossWeights:
         """The paper's weights (sec. 4: nocs 2.0, pose 0.3, rgb 5.0, ssim 1.0, depth 0.02, feature 0.3) and its plain
-        sum: no silhouette term, the full rendered gradient in the trunk."""
+        sum: no silhouette term, no 3D terms, the full rendered gradient in the trunk."""
         return cls(**{**dict(depth=0.02, mask=0.0, occupancy=0.0, anchor=0.0, render_to_trunk=1.0), **kw})
 
 

@@ -94,9 +94,7 @@ class Config:
     semantic_features: bool = True  # ablation: False = no per-Gaussian feature channels (no feature loss)
     feature_dim: int = 16  # C_f, feature channels per Gaussian; must equal the FeaturePCA width of the targets
     decoder_hidden: int = 64  # hidden width of the Gaussian attribute MLP
-    field_from_points: bool = (
-        True  # the observed points, at their predicted NOCS, are projected into the decoded planes
-    )
+    field_from_points: bool = False  # observed points projected into the decoded planes (measured: no gain)
     offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
     scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
     init_opacity: float = 0.1  # opacity at initialisation (mostly transparent, GUIDE section 3)

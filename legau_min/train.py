@@ -4,22 +4,25 @@ Reading order (nanoGPT's train.py, with a real command line):
     1. TrainConfig              every knob, with a comment
     2. checkpoints              in checkpoints.py (save atomically, load with clear errors); re-exported here
     3. TrainData                the dataset plus the frozen encoder's cached image features and feature targets
-    4. the step                 the NOCS and pose losses on the whole batch, the rendered losses on a subset
+    4. the step                 the NOCS and pose losses on the whole batch, the field's losses on a subset
     5. train                    AdamW, warm-up + cosine, clipping, progress bar, JSON-lines log, validation,
                                 last/best checkpoints, Ctrl-C saves, exact --resume, the curves PNG
     6. bench-train              the step time and what dominates it
 
 Choices the paper leaves open (or that a CPU forces), decided here:
-- Rendered losses on a subset. Every sample gets the NOCS and pose losses; only the first
-  `render_objects` samples of each (randomly drawn) batch are splatted, each from `render_views` of its
-  instance's supervision views drawn at random (the paper samples 4 of 42 views of every object).
+- Field losses on a subset. Every sample gets the NOCS and pose losses; the Gaussians of the first
+  `field_samples` samples of each (randomly drawn) batch are decoded for the 3D terms against the true surface
+  (losses.shape_losses; not in the paper, which supervises the field by rendering alone), and the first
+  `render_objects` of those are splatted, each from `render_views` of its instance's supervision views drawn at
+  random (the paper samples 4 of 42 views of every object). The decoder is a third of the step at 16 samples.
 - The feature loss reaches the Gaussians' geometry and opacity (gsplat's behaviour, one splat of
   [rgb, features] per view) unless `LossWeights.feature_grad_to_geometry` is False, which costs a second
   splat with detached geometry (Feature 3DGS's behaviour); the default here is True because the second splat
   would nearly double the step (see `bench-train`).
 - The loss balance (`LossWeights`, measured by `bench-train --grad-shares`): the rendered terms' gradient enters
-  the shared trunk scaled by `render_to_trunk` (0.01; the Gaussian decoder gets all of it), and the decoder's
-  gradient is clipped apart from the rest's. Under the paper's plain sum the rendered terms sent the trunk about
+  the shared trunk scaled by `render_to_trunk` (0.01; the Gaussian decoder gets all of it), the 3D terms' by
+  `shape_to_trunk` (0.01: at 0.1 both pose and shape were worse on val, README), and the decoder's gradient is
+  clipped apart from the rest's. Under the paper's plain sum the rendered terms sent the trunk about
   10 times the gradient of the NOCS and pose terms and the clip scaled every step down about 4 times; the
   objects with a front were then posed poorly (README, "Loss balance").
 - The field is watched: every step logs `opaque_min`, the fewest Gaussians with opacity >= 0.5 in a sample of the

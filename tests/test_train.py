@@ -55,6 +55,38 @@ def tiny_tc(tmp_path, **kw):
     return TrainConfig(**d)
 
 
+def test_the_field_terms_reach_the_trunk_by_their_own_factors(tmp_path, enc, data):
+    """With render_to_trunk = a and shape_to_trunk = b, the trunk's gradient of (rendered + 3D terms) is a times the
+    rendered terms' plus b times the 3D terms' full-gradient ones (each measured alone at factor 1), and the
+    decoder's gradient is the full one whatever a and b (the second decode of the splatted samples is the same
+    values behind another factor)."""
+    from legau_min.losses import RENDERED_TERMS, SHAPE_TERMS, total_loss
+
+    torch.manual_seed(0)
+    tc = tiny_tc(tmp_path, batch_size=4, render_objects=2, field_samples=3)
+    model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)  # away from the zero start: every term has a gradient
+    idx, views = step_choices(0, tc, len(data), 8)
+    b, feats, targets = data.batch(idx)
+    trunk = [p for n, p in model.named_parameters() if n.startswith("blocks.")]
+    dec = list(model.gaussians.parameters())
+
+    def grads(weights, names):
+        terms = loss_terms(model, b, feats, targets, views, replace(tc, weights=weights))
+        total, _ = total_loss({k: v for k, v in terms.items() if k in names}, weights)
+        g = torch.autograd.grad(total, trunk + dec, allow_unused=True)
+        return [torch.zeros_like(p) if x is None else x for p, x in zip(trunk + dec, g)]
+
+    one = LossWeights(render_to_trunk=1.0, shape_to_trunk=1.0)
+    g_r, g_s = grads(one, RENDERED_TERMS), grads(one, SHAPE_TERMS)
+    both = grads(LossWeights(render_to_trunk=0.3, shape_to_trunk=0.05), RENDERED_TERMS + SHAPE_TERMS)
+    n = len(trunk)
+    for k, (r, sh, x) in enumerate(zip(g_r, g_s, both)):
+        want = 0.3 * r + 0.05 * sh if k < n else r + sh
+        assert torch.allclose(x, want, atol=1e-6, rtol=1e-4), k
+    assert sum(float(x.abs().sum()) for x in g_s[:n]) > 0  # the 3D terms do reach the trunk
+
+
 def test_lr_schedule_closed_form():
     tc = TrainConfig(lr=1e-3, warmup=10, steps=110, min_lr_ratio=0.1)
     assert lr_at(0, tc) == pytest.approx(1e-4)
