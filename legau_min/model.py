@@ -14,7 +14,7 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     4. text embedding   (sec. 3.4)     the category prompt's sentence embedding, as tokens or as AdaLN
     5. field embedding  (sec. 3.4)     learnable triplane xy, xz, yz of R x R texels, each texel a token
     6. backbone         (sec. 3.5)     L alternating blocks: global attention, local attention, text step, MLP
-    7. Gaussian decoder (sec. 3.6)     K grid centres, triplane sampled there, MLP to Gaussian attributes
+    7. Gaussian decoder (sec. 3.6)     planes upsampled 8 -> 16, sampled at K = 16^3 grid centres, MLP to attributes
     8. NOCS and pose heads (sec. 3.7)  NOCS per point; rotation (6D), translation and size from pooled features
     9. LEGAU                           the module that wires 3-8 together, and the checks on its input
 
@@ -35,7 +35,9 @@ Choices the paper leaves open, decided here (each is repeated where it is implem
   would need the ground-truth symmetry at test time is required.
 - One MLP per block after the three attention steps (the paper's equation has none; VGGT has one after
   each attention), to keep the step cheap on a CPU.
-- Gaussian decoder: opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
+- Gaussian decoder: the refined planes are upsampled (`PlaneUpsample`, x `plane_upsample` = 2) before eq. 2 reads
+  them at a 16^3 grid, since one token per eighth of the cube cannot hold an object's shape; training adds a 3D
+  target from the mesh (losses.shape_losses). Opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
   residuals around the observed points' mean colour (`colour_from_points`); each point's image feature is extended
   by its pixel's colour (`point_rgb`). Without the first two, short runs faded to an empty field and every field
   was one dark grey (README, "Loss balance").
@@ -574,7 +576,8 @@ class GaussianDecoder(nn.Module):
     - Upsampling (LRM): the R x R refined plane tokens, projected to C_F channels, pass through
       log2(plane_upsample) `PlaneUpsample` stages (8 -> 16 texels by default) before eq. 2 reads them, and the
       grid is 16^3 (the paper: 32 x 32 planes read as they are, 131,072 Gaussians).
-    - The observation in the planes (`field_from_points`, ConvONet): each observed point's features (its refined
+    - Optionally (`field_from_points`, off by default: on val it gave no measurable gain over two seeds, README)
+      the observation in the planes (ConvONet): each observed point's features (its refined
       token, its fused feature, its colour; a linear map to C_F) are scatter-averaged into the upsampled planes at
       its predicted canonical position (`project_to_planes`; the NOCS head's output, without its gradient, so the
       field's losses do not move the NOCS), spread by a 3 x 3 convolution and added. The transformer's planes

@@ -919,7 +919,7 @@ def format_grad_shares(r: dict) -> str:
                      f"{100 * r['grad'][k] / gt:>7.1f}%")  # fmt: skip
     lines.append(f"{'total':<10}{lt:>14.4f}{'':>8}{r['grad_total']:>17.4f}")
     ratio = r["grad_render"] / max(r["grad_pose"], 1e-12)
-    lines.append(f"trunk gradient norm: NOCS + pose terms {r['grad_pose']:.4f}, rendered terms {r['grad_render']:.4f} "
+    lines.append(f"trunk gradient norm: NOCS + pose terms {r['grad_pose']:.4f}, field terms (rendered and 3D) {r['grad_render']:.4f} "
                  f"(ratio {ratio:.2f}); the clipping scales the trunk's step by {r['clip_scale']:.3f} on average")  # fmt: skip
     trunk = ", ".join(SHARED_TRUNK)
     lines.append(f"(shares of the gradient: each term's norm over the sum of the terms' norms; the trunk: {trunk})")
