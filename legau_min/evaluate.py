@@ -454,8 +454,9 @@ def format_tables(res: dict, title: str = "") -> str:
     if shape_cols:
         out += ["", "Shape and field: Chamfer-L1 (canonical units, diagonal 1) of the opaque Gaussians and of the "
                 "category's medoid training shape to the true surface; the field rendered from the supervision views: "
-                "silhouette IoU (alpha > 0.5) and RGB PSNR inside the true mask, against a flat-colour oracle "
-                "(each view in the object's true mean colour):",
+                "silhouette IoU (alpha > 0.5), the depth error (canonical units) inside the true mask where alpha > "
+                "0.5, and RGB PSNR inside the true mask, against a flat-colour oracle (each view in the object's true "
+                "mean colour):",
                 "", table(shape_cols, shape_fmt)]  # fmt: skip
     return "\n".join(out).strip() + "\n"
 
