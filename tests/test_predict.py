@@ -54,6 +54,27 @@ def test_predict_returns_a_pose(model, sample):
     assert len(fig.axes) >= 5
 
 
+def test_prediction_figure_shows_the_fields_depth_beside_the_truth(model, sample):
+    """With the true depths of two views the figure gets a second row: true depth, the field's depth, |error|, per
+    view; the |error| panel's mean is evaluate.masked_depth_error of the same render."""
+    from legau_min.evaluate import masked_depth_error
+    from legau_min.predict import render_prediction
+
+    ds = LegauDataset(SAMPLES_DIR, "val")
+    inst = int(sample["rec"]["instance"])
+    sup = ds.instances
+    vm, Ks = torch.as_tensor(sup["sup_viewmat"][inst][:2]), torch.as_tensor(sup["sup_K"][inst][:2])
+    res, true_depth = sup["sup_rgb"].shape[2], sup["sup_depth"][inst][:2].astype(np.float32)
+    p = predict(model, **args(sample), category="bottle")
+    fig = prediction_figure(p, sample["rgb"], sample["K"], views=(vm, Ks, sup["sup_rgb"][inst][:2], res, true_depth))
+    titles = [ax.get_title() for ax in fig.axes]
+    assert "true depth, view 0" in titles and "field's depth, view 1" in titles
+    _, depth, alpha = render_prediction(p, vm, Ks, res, depth=True)
+    want = masked_depth_error(*(torch.as_tensor(x) for x in (depth, true_depth, alpha, true_depth > 0))).numpy()
+    shown = [float(t.split("mean ")[1]) for t in titles if t.startswith("|error|")]
+    assert np.allclose(shown, want, atol=5e-4)  # printed to 3 decimals
+
+
 def test_invalid_depth_is_dropped_with_a_warning(model, sample):
     depth = sample["depth"].copy()
     where = np.flatnonzero(sample["mask"])
