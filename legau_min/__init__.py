@@ -1,7 +1,7 @@
 """legau_min: a readable, CPU-runnable reference for LEGAU-style category-level 6D pose estimation.
 
 Modules, in reading order:
-- geometry:   camera, pose, quaternion, 6D-rotation and Umeyama geometry (GUIDE section 2 conventions)
+- geometry:   camera, pose, quaternion, 6D-rotation and Umeyama geometry (the README's "Conventions")
 - categories: the category registry (symmetry, front, sizes, mean sizes, prompts)
 - shapes:     procedural category meshes in the NOCS frame, and `load_mesh` for your own files
 - render:     a vectorised CPU z-buffer mesh renderer (rgb, depth, mask, NOCS)

@@ -1,10 +1,10 @@
 """The category registry: one entry per object category, in a fixed order (a category id is an index).
 
 Every fact the rest of the project needs about a category lives here: its symmetry label (cutoop's
-names, GUIDE section 2), where its canonical front points, its metric size range and its text prompts.
+names), where its canonical front points, its metric size range and its text prompts.
 The shapes themselves (`make_object`) live in `shapes.py`.
 
-Canonical frame (NOCS, GUIDE section 2): y up, centred at the tight bounding-box centre, bounding-box
+Canonical frame (NOCS; README, "Conventions"): y up, centred at the tight bounding-box centre, bounding-box
 diagonal 1. Fronts, fixed for every non-symmetric category:
 - mug: the handle points toward +x.
 - laptop: the hinge runs along x at the back (-z); the keyboard base lies in the xz plane at the bottom

@@ -65,7 +65,7 @@ class Batch:
     rgb: torch.Tensor  # (B, 3, H, W) crop colour in [0, 1] (occluders and background included)
     depth: torch.Tensor  # (B, 1, H, W) metres, noisy, 0 where there is no measurement
     mask: torch.Tensor  # (B, 1, H, W) bool, the *visible* object (occluded pixels excluded)
-    K: torch.Tensor  # (B, 3, 3) intrinsics of the crop, pixels (GUIDE section 2)
+    K: torch.Tensor  # (B, 3, 3) intrinsics of the crop, pixels (README, "Conventions")
     points: torch.Tensor  # (B, N, 3) camera-frame metres, back-projected from the noisy depth in the mask
     uv: torch.Tensor  # (B, N, 2) continuous crop pixel coordinates of each point (pixel centre = i + 0.5)
     category_id: torch.Tensor  # (B,) int64 index into categories.CATEGORY_NAMES

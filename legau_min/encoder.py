@@ -11,7 +11,7 @@ The interface every image encoder here keeps:
     forward(rgb: (B, 3, H, W) in [0, 1]) -> (B, out_dim, H / stride, W / stride), `.out_dim`, `.stride`;
     feature cell (k, l) covers the image pixels [stride k, stride (k + 1)) x [stride l, stride (l + 1)), so
     its centre is at pixel coordinate (stride k + stride / 2); `sample_features` reads the map at the points'
-    continuous pixel coordinates (GUIDE section 3).
+    continuous pixel coordinates.
 
 Reading order: config, ConvEncoder, `sample_features`, the DINOv2 adapter, FeaturePCA, saving and loading.
 How the shipped encoder was pretrained, the linear probe and their two commands are in encoder_train.py
@@ -135,7 +135,7 @@ class FrozenConvEncoder(_Frozen, ConvEncoder):
 
 
 def sample_features(feats: torch.Tensor, uv: torch.Tensor, image_hw: tuple[int, int]) -> torch.Tensor:
-    """Bilinear read of a feature map at continuous pixel coordinates (GUIDE section 3).
+    """Bilinear read of a feature map at continuous pixel coordinates.
 
     feats: (B, C, h, w) covering an image of image_hw = (H, W) pixels;  uv: (B, N, 2) pixels (u right, v down;
     a pixel centre is i + 0.5). Returns (B, N, C). grid_sample at (2u/W - 1, 2v/H - 1) with align_corners=False

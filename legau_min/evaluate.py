@@ -5,7 +5,7 @@ dataset (`predict_batch`), the shape reference (`medoid_surfaces`, `canonical_me
 and their summary (`evaluate_indices`, `summarise`), the tables (`format_tables`), the user's own meshes
 (`mesh_batches`), the CLI.
 
-What is measured (metrics.py holds the definitions; GUIDE section 4):
+What is measured (metrics.py holds the definitions, after cutoop):
 - Pose: exact oriented-box IoU after symmetric snapping, symmetry-aware rotation error, translation error;
   the paper's table (AUC@IoU25/50/75, VUS@5deg2cm..10deg5cm) and the plain accuracies, computed per category
   and then averaged over the categories. Mugs are scored with the label of each sample: `none` when the handle
@@ -591,7 +591,7 @@ def main(argv=None) -> int:
                          "tunes on; make-data --test-instances-per-category writes it)")  # fmt: skip
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"], help="regressed pose or NOCS + Umeyama")
     ap.add_argument("--refine", type=int, default=0,
-                    help="test-time refinement steps through the field (default 0 = none; README: recommended N)")  # fmt: skip
+                    help="test-time refinement steps through the field (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
     ap.add_argument("--json", default=None, help="write the JSON here (and the markdown tables beside it, .md)")
     ap.add_argument("--max-samples", type=int, default=None,
                     help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip

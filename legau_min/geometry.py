@@ -1,4 +1,4 @@
-"""Camera and rotation geometry, with one set of conventions used everywhere (GUIDE section 2).
+"""Camera and rotation geometry, with one set of conventions used everywhere (stated below and in the README's "Conventions").
 
 - Camera: OpenCV pinhole, x right, y down, z forward; K is 3x3 in pixels.
 - Pixels are continuous: pixel (column i, row j) covers [i, i+1) x [j, j+1), centre (i+0.5, j+0.5).
@@ -230,7 +230,7 @@ BOX_EDGES = [(a, a ^ (1 << b)) for a in range(8) for b in range(3) if not a & (1
 # first two columns of R: 6D = [a1, a2] = [x column, y column]. Every 6-vector decodes to a rotation by
 # Gram-Schmidt, and the map is continuous, which is why a network regresses it instead of a quaternion.
 # The similarity fit is Umeyama 1991 ("Least-squares estimation of transformation parameters between two
-# point patterns"), the NOCS baseline's pose-from-correspondences step (GUIDE sections 3 and 7).
+# point patterns"), the NOCS baseline's pose-from-correspondences step.
 
 
 def _normalize(v, eps: float = 1e-12):
@@ -250,7 +250,7 @@ def rotation_6d_to_matrix(x, y_first=False):
     LEGAU paper, sec. 3.7, eq. 7: R = [r1_hat, r2_hat, r1_hat x r2_hat] (Zhou et al. 2019: x-first); the model
     decodes y-first (below), which keeps the symmetry axis of y-symmetric objects exactly the supervised column.
 
-    np/torch; the torch path is differentiable. Two orders (GUIDE section 2):
+    np/torch; the torch path is differentiable. Two orders (README, "Conventions"):
     - x-first (Zhou): x = a1/|a1|, z = normalize(x cross a2), y = z cross x.
     - y-first (GPV-Pose, AG-Pose): y = a2/|a2|, x = normalize(a1 - (a1.y) y), z = x cross y. The y column is
       exactly the normalised a2, so for y-symmetric categories a loss on a2 alone supervises all that matters.
@@ -417,7 +417,7 @@ def ransac_umeyama(
 
     Hypotheses are ranked by the MSAC cost sum_i min(r_i^2, threshold^2) (Torr and Zisserman 2000), which
     prefers the tighter of two hypotheses with equally many inliers. Unlike NOCS's reference code, R is the
-    rotation itself (no transpose; GUIDE section 3).
+    rotation itself (no transpose).
     """
     was_torch = isinstance(src, torch.Tensor)
     like = src if was_torch else None
@@ -468,14 +468,14 @@ def ransac_umeyama(
 def pose_from_nocs(
     nocs, points, seed, *, iters: int = 100, threshold: float | None = None, size_quantile: float = 0.99
 ):
-    """The NOCS baseline: pose and size from per-point NOCS by `ransac_umeyama` (GUIDE sections 3 and 7).
+    """The NOCS baseline: pose and size from per-point NOCS by `ransac_umeyama`.
 
     nocs: (N, 3) NOCS values in [0, 1] (canonical coordinate + 0.5);  points: (N, 3) camera-frame metres.
     Returns R (3, 3), t (3,) metres (the box centre), size (3,) metres, scale (metres per canonical unit, the
     box diagonal) and the inlier mask (N,), so that points ~ scale R (nocs - 0.5) + t.
 
     Size: 2 * scale * the `size_quantile` quantile (per axis) of |nocs - 0.5| over the inliers. The NOCS code
-    takes the maximum, which one wrong point can inflate (GUIDE section 7); the 99th percentile ignores the
+    takes the maximum, which one wrong point can inflate; the 99th percentile ignores the
     worst 1% and, on a partial view, only under-reads an extent whose extreme is not seen (as the max does).
     """
     arr = nocs.detach().cpu().numpy() if isinstance(nocs, torch.Tensor) else np.asarray(nocs)

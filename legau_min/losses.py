@@ -135,7 +135,7 @@ def rotation_loss(pred_rot: torch.Tensor, gt_R: torch.Tensor, sym: list[str]) ->
 
     pred_rot: (B, 6) the network's 6D output [x column, y column] (or (B, 3, 3) matrices, whose 6D is taken);
     gt_R: (B, 3, 3);  sym: B labels. Supervises the rotation head. For a `y-cone` sample only the y column
-    (the last 3 entries) is compared: its x column is arbitrary, and the y-first 6D decoding (GUIDE section 2)
+    (the last 3 entries) is compared: its x column is arbitrary, and the y-first 6D decoding (README, "Conventions")
     makes the y column the symmetry axis exactly. Each sample's loss is the mean over the entries it
     supervises (6 or 3), so both kinds weigh the same; then the mean over the batch.
     """
@@ -286,7 +286,7 @@ def depth_loss(render_depth: torch.Tensor, target_depth: torch.Tensor, mask: tor
     mask: (B, V, 1, h, w) bool, the ground-truth silhouette. Supervises where the Gaussians sit along each
     ray. Only the silhouette counts: outside it the target depth is undefined (0) and the RGB loss already
     penalises stray opacity. Mean over the masked pixels of the whole batch (0 if the mask is empty).
-    The trainer should pass expected depth sum(w z) / sum(w) (GUIDE section 3), not the accumulated sum,
+    The trainer should pass expected depth sum(w z) / sum(w), not the accumulated sum,
     which is biased toward 0 at soft edges.
     """
     _check_images(render_depth, target_depth, "depth_loss")
@@ -408,7 +408,7 @@ def shape_losses(means: torch.Tensor, opacities: torch.Tensor, surface: torch.Te
 @dataclass
 class LossWeights:
     """Weights of the loss terms and how the rendered ones reach the network. The defaults are what training uses;
-    `LossWeights.paper()` gives the paper's (section "Implementation Details"; GUIDE section 1).
+    `LossWeights.paper()` gives the paper's (section "Implementation Details").
 
     total = nocs L_nocs + pose (L_rot + L_trans + L_size) + rgb (L_rgb_l1 + ssim L_rgb_ssim)
             + depth L_depth + feature L_feature + mask L_mask + occupancy L_occupancy + anchor L_anchor,
@@ -418,14 +418,14 @@ class LossWeights:
 
     Why not the paper's plain sum: at this scale the weighted SSIM term was 86 % of the total loss and its gradient
     in the shared trunk about 20 times that of rotation + NOCS (`bench-train --grad-shares`), so the trunk
-    learned to render and the pose of the objects with a front stalled (README, "Loss balance"). Lowering
+    learned to render and the pose of the objects with a front stalled (data_samples/results/loss_balance.md). Lowering
     the rgb weight alone also slows the decoder, whose parameters only the rendered terms train; a factor on
     the trunk's share leaves the decoder's learning untouched (Adam normalises its step) and sets the trunk's
     mixture directly. The factor was chosen from the measured trunk shares (bench-train --grad-shares) and short
-    runs compared on the val split (README). The depth weight is raised from 0.02 (at which nothing pulled the
+    runs compared on the val split (data_samples/results/loss_balance.md). The depth weight is raised from 0.02 (at which nothing pulled the
     Gaussians onto the surface) and the silhouette term is new (it stops the field's collapse). The 3D terms are
     new too: eight 32 px views leave the shape under-determined, and with them the val Chamfer-L1 of the field
-    halved at equal steps (README, "The field"); sending their gradient into the trunk at 0.1 instead of 0.01
+    halved at equal steps (data_samples/results/field.md); sending their gradient into the trunk at 0.1 instead of 0.01
     made pose and shape worse, so both factors are 0.01.
     """
 

@@ -6,10 +6,10 @@ In reading order:
 - `rotation_error_deg`, `translation_error_cm`;
 - `iou_3d`: the exact intersection over union of two oriented boxes (a convex polyhedron's volume);
 - `pose_errors`, `pose_metrics` (and `per_class_metrics`, `metrics_from_errors`): accuracies, AUC@IoU and
-  VUS with cutoop's thresholds and grids, per class then averaged over classes (GUIDE section 4);
+  VUS with cutoop's thresholds and grids, per class then averaged over classes (cutoop's definition);
 - `chamfer_l1`: the shape metric.
 
-Conventions (GUIDE section 2): a pose maps object to camera, x_cam = R x_obj + t; a box is centred at t with
+Conventions (README, "Conventions"): a pose maps object to camera, x_cam = R x_obj + t; a box is centred at t with
 side lengths `size` along the object axes; a symmetry acts on object coordinates, so R and R @ S (S in the
 label's group) describe the same observed object.
 """
@@ -160,7 +160,7 @@ def rotation_error_deg(R_pred, R_gt, sym) -> np.ndarray:
     """Symmetry-aware geodesic rotation error in degrees: (B,) (or () for single (3, 3) inputs).
 
     The minimum over the label's group of angle(R_pred S, R_gt); for `y-cone` that is the angle between the
-    two y axes, for `any` it is 0. The arccos argument is clipped to [-1, 1] (GUIDE section 4).
+    two y axes, for `any` it is 0. The arccos argument is clipped to [-1, 1] (cutoop's definition).
     """
     return rotation_angle_deg(snap_rotation(R_pred, R_gt, sym), np.asarray(R_gt, dtype=np.float64))
 
@@ -393,7 +393,7 @@ def pose_metrics(pred_R, pred_t, pred_size, gt_R, gt_t, gt_size, sym, classes) -
 
     pred_R, gt_R: (B, 3, 3);  pred_t, gt_t: (B, 3) metres;  pred_size, gt_size: (B, 3) metres;
     sym: B cutoop labels;  classes: B class labels. Keys: IoU25/50/75 (IoU > t), AUC@IoU25/50/75,
-    5deg2cm, 5deg5cm, 10deg2cm, 10deg5cm (deg < a and cm < b), VUS@ the same four (GUIDE section 4).
+    5deg2cm, 5deg5cm, 10deg2cm, 10deg5cm (deg < a and cm < b), VUS@ the same four (cutoop's definition).
     """
     e = pose_errors(pred_R, pred_t, pred_size, gt_R, gt_t, gt_size, sym)
     return metrics_from_errors(e["iou"], e["rot_deg"], e["trans_cm"], classes)

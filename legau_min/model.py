@@ -18,10 +18,10 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     8. NOCS and pose heads (sec. 3.7)  NOCS per point; rotation (6D), translation and size from pooled features
     9. LEGAU                           the module that wires 3-8 together, and the checks on its input
 
-References: LEGAU (the paper beside the GUIDE); VGGT (alternating attention, qk-norm, LayerScale);
+References: LEGAU (the paper); VGGT (alternating attention, qk-norm, LayerScale);
 EG3D (triplanes); DiT (adaLN-Zero conditioning); PointNet / PointNet++ (point encoder, farthest point
 sampling, grouping, inverse-distance feature propagation); Zhou et al. 2019 (6D rotations); GPV-Pose
-and AG-Pose (translation and size as residuals, y-first 6D decoding). Conventions: GUIDE section 2.
+and AG-Pose (translation and size as residuals, y-first 6D decoding). Conventions: the README's "Conventions".
 
 Choices the paper leaves open, decided here (each is repeated where it is implemented):
 - Local tokens: M = R*R farthest-point-sampled centres (started from the point nearest the centroid, so
@@ -40,7 +40,7 @@ Choices the paper leaves open, decided here (each is repeated where it is implem
   target from the mesh (losses.shape_losses). Opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
   residuals around the observed points' mean colour (`colour_from_points`); each point's image feature is extended
   by its pixel's colour (`point_rgb`). Without the first two, short runs faded to an empty field and every field
-  was one dark grey (README, "Loss balance").
+  was one dark grey (data_samples/results/loss_balance.md).
 - Text: `text_mode="cross1"` is the paper's cross-attention to a single text token (degenerate: with one
   key the softmax is 1 and every token receives the same vector); "cross" attends to all T prompt
   embeddings; "adaln" (default) modulates every sub-layer by a scale, shift and gate computed from the
@@ -99,7 +99,7 @@ class Config:
     field_from_points: bool = False  # observed points projected into the decoded planes (measured: no gain)
     offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
     scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
-    init_opacity: float = 0.1  # opacity at initialisation (mostly transparent, GUIDE section 3)
+    init_opacity: float = 0.1  # opacity at initialisation (mostly transparent)
     opacity_gain: float = 10.0  # opacity = sigmoid(gain raw + logit(init)): it learns gain x faster (as 3DGS's lr)
     # --- text ---
     use_text: bool = True  # ablation: False = no text at all; the category enters only via the mean size
@@ -576,7 +576,8 @@ class GaussianDecoder(nn.Module):
     - Upsampling (LRM): the R x R refined plane tokens, projected to C_F channels, pass through
       log2(plane_upsample) `PlaneUpsample` stages (8 -> 16 texels by default) before eq. 2 reads them, and the
       grid is 16^3 (the paper: 32 x 32 planes read as they are, 131,072 Gaussians).
-    - Optionally (`field_from_points`, off by default: on val it gave no measurable gain over two seeds, README)
+    - Optionally (`field_from_points`, off by default: on val it gave no measurable gain over two seeds,
+      data_samples/results/field.md)
       the observation in the planes (ConvONet): each observed point's features (its refined
       token, its fused feature, its colour; a linear map to C_F) are scatter-averaged into the upsampled planes at
       its predicted canonical position (`project_to_planes`; the NOCS head's output, without its gradient, so the
@@ -860,9 +861,9 @@ class LEGAU(nn.Module):
     (B, C_img, H', W') to skip it (they can be cached: the encoder never changes).
     With `point_rgb` each point's image feature is extended by the crop's colour at its pixel (3 numbers): the
     paper's DINOv2 features carry colour, the small stand-in CNN explains only about half of it (a ridge probe:
-    held-out R^2 0.51, GUIDE section 9), and the field's Gaussians can learn their colours only from what the
+    held-out R^2 0.51), and the field's Gaussians can learn their colours only from what the
     tokens carry. With `colour_from_points` the Gaussians' colours are residuals around the points' mean
-    observed colour: the first model, without it, learned one dark grey for every object (GUIDE section 9).
+    observed colour: the first model, without it, learned one dark grey for every object (README, "Deviations from the paper").
     With use_text the category reaches the network only through the text embedding; the size residual
     is added to the category's mean size (looked up by id, the one place the id is read). With use_text off the
     category enters only through that mean size.
@@ -984,7 +985,7 @@ class LEGAU(nn.Module):
         # local embedding: frozen image features at the points' pixels, PointNet on the centred points
         with torch.no_grad():
             feats = self.image_encoder(rgb) if image_features is None else image_features
-            img = sample_features(feats, uv, (H, W))  # (B, N, C_img), GUIDE section 3
+            img = sample_features(feats, uv, (H, W))  # (B, N, C_img), bilinear at the pixel centres
             point_rgb = sample_features(rgb, uv, (H, W))  # (B, N, 3) the colour at each point's pixel
             if cfg.point_rgb:  # the pixel's own colour: the small frozen CNN keeps only about half of it
                 img = torch.cat([img, point_rgb], -1)  # (B, N, C_img + 3)

@@ -2,7 +2,7 @@
 `python -m legau_min eval --nocs-dir` scores a checkpoint on it.
 
 The layout, as NOCS's own loader reads it (hughw19/NOCS_CVPR2019 `dataset.py`: load_depth, process_data,
-load_mask; GUIDE section 10), one frame = five files with a common prefix XXXX:
+load_mask), one frame = five files with a common prefix XXXX:
 - `XXXX_color.png`   uint8 RGB.
 - `XXXX_depth.png`   millimetres: REAL275 writes uint16 single channel (what we write); CAMERA writes 3 channels
                      that the loader decodes as channel 1 x 256 + channel 2 of cv2's BGR order, i.e. G x 256 + R.

@@ -1,6 +1,6 @@
 """Prediction for one RGB-D crop: `predict(...)` and `python -m legau_min predict`.
 
-Input, the same as a training sample sees (GUIDE section 2): an RGB crop (H, W, 3), its depth (H, W) in metres,
+Input, the same as a training sample sees (README, "Conventions"): an RGB crop (H, W, 3), its depth (H, W) in metres,
 the object's mask (H, W), the crop's intrinsics K (3, 3) and the category name. The points are the mask's
 pixels with a valid depth, back-projected at their pixel centres (i + 0.5, j + 0.5); N = the model's
 `n_points` of them are drawn (seeded, with replacement when fewer are valid, as the dataset does). Output:
@@ -163,7 +163,7 @@ def _valid_pixels(depth, mask, stacklevel: int = 3) -> tuple[np.ndarray, int]:
 
 def backproject_pixels(depth, K, pix) -> tuple[np.ndarray, np.ndarray]:
     """Flat pixel indices (n,) of a depth map (H, W) -> camera points (n, 3) and pixel centres uv (n, 2):
-    x = (u - cx) / fx z, y = (v - cy) / fy z at u = column + 0.5, v = row + 0.5 (GUIDE section 2)."""
+    x = (u - cx) / fx z, y = (v - cy) / fy z at u = column + 0.5, v = row + 0.5 (README, "Conventions")."""
     W = depth.shape[1]
     rows, cols = pix // W, pix % W
     uv = np.stack([cols + 0.5, rows + 0.5], 1)
@@ -289,7 +289,7 @@ def crop_box(mask: np.ndarray, context: float = CROP_CONTEXT) -> tuple[float, fl
     """The crop rule: (x0, y0, side) in continuous frame pixels of the square to cut around the mask.
 
     mask: (H, W) bool. The mask's bounding box covers columns i_lo..i_hi and rows j_lo..j_hi, i.e. the continuous
-    box [i_lo, i_hi + 1) x [j_lo, j_hi + 1) (pixel (i, j) covers [i, i + 1) x [j, j + 1), GUIDE section 2). The
+    box [i_lo, i_hi + 1) x [j_lo, j_hi + 1) (pixel (i, j) covers [i, i + 1) x [j, j + 1); README, "Conventions"). The
     crop is the square centred on that box with side = context x its longer side; x0, y0 is its top-left corner
     (it may reach outside the frame: those pixels read as empty).
     """
@@ -671,7 +671,7 @@ def main(argv=None) -> int:
                     help="the regressed pose (default) or NOCS + RANSAC Umeyama")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="which points are drawn, and the RANSAC's seed (default 0)")
     ap.add_argument("--refine", type=int, default=0,
-                    help="test-time refinement steps through the field (default 0 = none; README: recommended N)")  # fmt: skip
+                    help="test-time refinement steps through the field (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
     ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")

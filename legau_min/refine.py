@@ -12,7 +12,7 @@ silhouette matches the observed mask (and, when their weights are set, the splat
 and the splatted features the frozen encoder's). Only inputs the model already has are read (depth, mask, K):
 no ground truth. The defaults (silhouette only, steps of 0.003) were chosen on the val split: the field's surface
 sits a few hundredths of a diagonal off the object's, so depth pulled the translation away, and larger steps
-fitted the field's own errors (README, "Test-time refinement").
+fitted the field's own errors (data_samples/results/refinement.md).
 
 Robustness, each a choice written down:
 - occluded pixels are ignored: outside the visible mask, an observed depth more than `occlusion_margin`
@@ -51,7 +51,9 @@ class RefineConfig:
     max_trans: float = 0.25  # bound of the translation update per axis, object diagonals (tanh)
     max_log_scale: float = 0.2  # bound of the log-scale update (tanh): the size moves by at most 22 %
     w_mask: float = 1.0  # weight of the balanced silhouette term
-    w_depth: float = 0.0  # weight of the robust depth term (off: the field's surface is biased, see README)
+    w_depth: float = (
+        0.0  # weight of the robust depth term (off: the field's surface is biased, data_samples/results/refinement.md)
+    )
     depth_scale: float = 0.02  # Cauchy scale of the depth residual, object diagonals
     occlusion_margin: float = 0.02  # observed depth this far (diagonals) in front of the render = an occluder
     w_feature: float = 0.0  # weight of the semantic-feature term (1 - cosine against the frozen encoder's PCA)

@@ -4,7 +4,7 @@
 (R, t) (x_cam = R x_obj + t) through pinhole intrinsics K and returns per-pixel colour, depth, mask, NOCS
 and the visible face id. It is the ground-truth generator of the whole project, so it favours exactness:
 
-- Coverage is decided at pixel centres (i + 0.5, j + 0.5) (GUIDE section 2) by barycentric edge tests,
+- Coverage is decided at pixel centres (i + 0.5, j + 0.5) (README, "Conventions") by barycentric edge tests,
   no anti-aliasing, so a pixel is either on a face or not, and depth / NOCS are exact surface values there.
 - Depth is interpolated perspective-correctly (1/z is affine in the image), so it equals the ray-cast depth
   through the pixel centre; NOCS likewise interpolates the object-frame position.

@@ -1,7 +1,7 @@
 """Procedural category meshes in the canonical NOCS frame, and `load_mesh` for your own mesh files.
 
 `make_object(category, seed)` builds one instance of a parametric family with trimesh and returns it in
-the canonical NOCS frame (GUIDE section 2): y up, centred at the tight bounding-box centre, bounding-box
+the canonical NOCS frame (README, "Conventions"): y up, centred at the tight bounding-box centre, bounding-box
 diagonal 1. The same (category, seed) always gives the same bytes: every draw comes from
 `np.random.default_rng([category_id, seed])`, never from a global generator.
 

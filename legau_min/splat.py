@@ -1,7 +1,7 @@
 """A readable, differentiable, pure-torch Gaussian splatter for colour, depth, alpha and feature maps.
 
 References: Kerbl et al. 2023, "3D Gaussian Splatting for Real-Time Radiance Field Rendering"; Zwicker et
-al. 2001, "EWA Splatting" (the projection); gsplat 1.5.3 (its math and constants, GUIDE section 3; its
+al. 2001, "EWA Splatting" (the projection); gsplat 1.5.3 (its math and constants; its
 `_torch_impl.py` for the idea of a readable path beside a fast one).
 
 What one call does, for each render:
@@ -64,7 +64,7 @@ from .ply import load_ply, save_ply  # noqa: F401 (re-exported: splat.save_ply /
 from .splat_fast import Thresholds, composite, pair_counts
 from .splat_fast import _ellipse_runs as _fast_ellipse_runs
 
-# --- constants (gsplat 1.5.3, GUIDE section 3) ----------------------------------------------------------
+# --- constants (gsplat 1.5.3) ----------------------------------------------------------
 
 ALPHA_MIN = 1.0 / 255.0  # a pair whose alpha is below this is skipped
 ALPHA_MAX = 0.999  # alpha is clamped here so that 1 - alpha (and log(1 - alpha)) stays finite

@@ -2,7 +2,7 @@
 
 - `torch` (the default): splat.rasterize, the readable pure-torch splatter, on whatever device its inputs are.
 - `gsplat`: nerfstudio's gsplat (>= 1.5, CUDA kernels; `pip install legau_min[gsplat]`), whose conventions
-  splat.py follows (GUIDE section 3): pixel centres at i + 0.5, w-first quaternions, linear scales, eps2d 0.3 px^2,
+  splat.py follows: pixel centres at i + 0.5, w-first quaternions, linear scales, eps2d 0.3 px^2,
   the 3.33-sigma boxes, alpha < 1/255 skipped, the 1e-4 transmittance stop, premultiplied colours plus
   T * background, expected depth. So both give the same images and gradients within float tolerance
   (tests/test_splat_gsplat.py checks it on a GPU); gsplat is what the paper preset needs on a GPU (K = 131,072

@@ -1,7 +1,7 @@
 """Plotting helpers (matplotlib): image grids, NOCS maps, coloured point clouds, pose axes and 3D boxes.
 
 Every function draws into a matplotlib Axes (made for you when `ax` is None) and returns it, so figures compose.
-Images are (H, W, 3) floats in [0, 1] or (3, H, W) tensors; poses follow GUIDE section 2 (x_cam = R x_obj + t).
+Images are (H, W, 3) floats in [0, 1] or (3, H, W) tensors; poses follow the README's "Conventions" (x_cam = R x_obj + t).
 """
 
 from __future__ import annotations
