@@ -31,6 +31,16 @@ COMMANDS = {
         "bench_refine_main",
         "time per crop of test-time refinement (N = 0, 10, 30)",
     ),
+    "tune-refine": (
+        "legau_min.evaluate",
+        "tune_refine_main",
+        "choose test-time refinement on val and record it in the checkpoint (--refine auto)",
+    ),
+    "bench-robust": (
+        "legau_min.robust_bench",
+        "main",
+        "the model on frames with corrupted masks and depth, sensor filter on and off",
+    ),
     "eval": ("legau_min.evaluate", "main", "pose and shape metrics of a checkpoint on held-out data"),
     "export-nocs": (
         "legau_min.nocs_format",

@@ -61,6 +61,7 @@ class Arm:
     doc: str  # one line for the tables
     model: dict = field(default_factory=dict)  # Config overrides of the `small` preset
     train: dict = field(default_factory=dict)  # TrainConfig overrides
+    weights: dict = field(default_factory=dict)  # LossWeights overrides
 
 
 ARMS = {
@@ -70,14 +71,23 @@ ARMS = {
     "no_text": Arm("no text embedding (mean size only)", model={"use_text": False}),
     "text_cross1": Arm("the paper's cross-attention to one text token", model={"text_mode": "cross1"}),
     "no_render": Arm("field tokens kept, no field losses", train={"render_objects": 0, "field_samples": 0}),
+    # couplings of the field to pose (issue: does the field help pose?)
+    "geometry_to_trunk": Arm(
+        "rendered depth and silhouette reach the trunk at 0.1 (colour stays at 0.01)",
+        weights={"geometry_to_trunk": 0.1},
+    ),  # fmt: skip
+    "nocs_from_field": Arm("a second NOCS pass reads the field at the first estimate", model={"nocs_from_field": True}),
+    "pose_reads_field": Arm("the pose head reads the field over the whole cube", model={"pose_reads_field": True}),
 }
 DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN
 MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 3 seeds for these
 FRONTS = ("camera", "laptop", "mug (handle visible)")  # categories (and the mug group) whose front matters
 METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm")  # the pose metrics of the tables, eval's keys
 FIELD_METRICS = ("silhouette_iou", "psnr_masked", "psnr_flat_oracle", "chamfer_l1", "chamfer_l1_medoid")
-DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0)}  # metric: (degrees, centimetres)
+DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0), "IoU75": None}  # (degrees, centimetres) or IoU
+GROUPS = FRONTS + ("occluded", "unoccluded")  # the breakdowns of the deltas; occluded: an occluder hides part
 RESAMPLES = 10_000
+MIN_INSTANCES = 5  # fewer test instances in a category: its interval is (nearly) degenerate; the tables warn
 BOOTSTRAP_SEED = 0
 
 # The paper's Table 2 (LEGAU), 10deg5cm in points: (dataset, full, without). Its printed percentages are relative.
@@ -110,7 +120,8 @@ def arm_spec(name: str) -> dict:
 def job_settings(spec: dict, seed: int, study: dict) -> dict:
     """What a run folder's job.json records: everything that must match for --resume to reuse the run."""
     keys = ("config", "data", "steps", "batch_size", "val_samples") if spec["kind"] == "train" else ()
-    return {**spec, "seed": seed, "test_data": study["test_data"], **{k: study[k] for k in keys}}
+    split = {"split": study["split"]} if study.get("split", "test") != "test" else {}  # old job.json files: test
+    return {**spec, "seed": seed, "test_data": study["test_data"], **split, **{k: study[k] for k in keys}}
 
 
 def _tee(path: Path):
@@ -123,11 +134,12 @@ def _tee(path: Path):
     return log
 
 
-def score_checkpoint(ckpt, test_data, pose_from: str = "head", refine: int = 0, batch_size: int = 32) -> dict:
-    """eval's tables of checkpoint `ckpt` on the whole `test` split of `test_data`, with per-sample errors.
+def score_checkpoint(ckpt, test_data, pose_from: str = "head", refine: int = 0, batch_size: int = 32,
+                     split: str = "test") -> dict:  # fmt: skip
+    """eval's tables of checkpoint `ckpt` on the whole `split` (test) of `test_data`, with per-sample errors.
 
     Returns {"overall", "per_category", "samples": {"instance", "category", "rot_deg", "trans_cm", "iou",
-    "handle_visible"} (numpy arrays, one entry per sample), "eval_s", "refine_s_per_crop" (with refine)}.
+    "handle_visible", "occluded" (the hidden fraction)} (numpy arrays, one entry per sample), "eval_s", "refine_s_per_crop" (with refine)}.
     """
     import torch
 
@@ -137,7 +149,7 @@ def score_checkpoint(ckpt, test_data, pose_from: str = "head", refine: int = 0, 
 
     torch.set_num_threads(1)
     model, _ = load_checkpoint(ckpt)
-    ds = LegauDataset(test_data, "test")
+    ds = LegauDataset(test_data, split)
     t0 = time.perf_counter()
     kw = {"refine": refine} if refine else {}
     res = evaluate_indices(model, ds, np.arange(len(ds)), pose_from, None, batch_size, canonical_medoid_surfaces(),
@@ -146,7 +158,8 @@ def score_checkpoint(ckpt, test_data, pose_from: str = "head", refine: int = 0, 
     out = {"overall": res["overall"], "per_category": res["per_category"], "eval_s": time.perf_counter() - t0,
            "samples": {"instance": np.asarray(ds.arrays["instance"])[per["index"]], "category": per["category"],
                        "rot_deg": per["rot_deg"], "trans_cm": per["trans_cm"], "iou": per["iou"],
-                       "handle_visible": per["handle_visible"]}}  # fmt: skip
+                       "handle_visible": per["handle_visible"],
+                       "occluded": np.asarray(ds.arrays["occluded"])[per["index"]]}}  # fmt: skip
     if "refine_s" in res:
         out["refine_s_per_crop"] = res["refine_s"] / len(ds)
     return out
@@ -167,6 +180,7 @@ def run_job(job: dict) -> dict:
     """
     import torch
 
+    from .losses import LossWeights
     from .train import TrainConfig, read_checkpoint, train
 
     torch.set_num_threads(1)
@@ -175,7 +189,9 @@ def run_job(job: dict) -> dict:
     log = _tee(folder / "train.out")
     t0 = time.perf_counter()
     if s["kind"] == "derived":
-        r = score_checkpoint(job["checkpoint"], s["test_data"], s["pose_from"], s["refine"])
+        r = score_checkpoint(
+            job["checkpoint"], s["test_data"], s["pose_from"], s["refine"], split=s.get("split", "test")
+        )
         _write_result(folder, r, {"wall_s": time.perf_counter() - t0, "checkpoint": job["checkpoint"]})
         return {"name": job["name"], "status": "done"}
     last = folder / "last.pt"
@@ -185,7 +201,7 @@ def run_job(job: dict) -> dict:
         tc = TrainConfig(config=s["config"], data=s["data"], out=str(folder), steps=s["steps"],
                          batch_size=s["batch_size"], seed=s["seed"], threads=1, val_every=0,
                          val_samples=s["val_samples"], progress=False, max_minutes=job.get("budget_min", 0.0),
-                         model=dict(s["model"]), **s["train"])  # fmt: skip
+                         model=dict(s["model"]), weights=LossWeights(**s.get("weights", {})), **s["train"])  # fmt: skip
         res = train(tc, resume=last.exists(), log=log, overwrite=not last.exists())  # no last.pt: start afresh
         wall += time.perf_counter() - t0
         (folder / "wall_s.json").write_text(json.dumps({"wall_s": wall}))  # a resumed run adds to it
@@ -197,7 +213,7 @@ def run_job(job: dict) -> dict:
     (folder / "val.json").write_text(json.dumps(val))
     blob = read_checkpoint(last)
     t1 = time.perf_counter()
-    r = score_checkpoint(last, s["test_data"])
+    r = score_checkpoint(last, s["test_data"], split=s.get("split", "test"))
     wall += time.perf_counter() - t1
     step_s = blob.get("elapsed_s", float("nan")) / max(1, blob["step"])
     _write_result(folder, r, {"wall_s": wall, "step_s": step_s, "train_s": blob.get("elapsed_s"), "val": val,
@@ -210,27 +226,57 @@ def run_job(job: dict) -> dict:
 # --------------------------------------------------------------------------------------------------
 
 
+def success(s: dict, metric: str) -> np.ndarray:
+    """Per-sample success of `metric` as eval counts it: rotation < a degrees and translation < b cm (strict), or
+    for IoU75 a 3D IoU > 0.75 (strict). s: one seed's sample arrays."""
+    if DELTA_METRICS[metric] is None:
+        return np.asarray(s["iou"]) > 0.75
+    deg, cm = DELTA_METRICS[metric]
+    return (np.asarray(s["rot_deg"]) < deg) & (np.asarray(s["trans_cm"]) < cm)
+
+
+def group_mask(s: dict, group: str | None) -> np.ndarray | None:
+    """The samples of one seed's arrays in `group`: a category ("camera"), "mug (handle visible)", "occluded"
+    (an occluder hides part of the object) or "unoccluded"; None: all. Returns None when the arrays do not record
+    what the group needs (samples.npz of a study before occlusion was recorded)."""
+    n = len(np.asarray(s["category"]))
+    if group is None:
+        return np.ones(n, bool)
+    if group in ("occluded", "unoccluded"):
+        if "occluded" not in s:
+            return None
+        occ = np.asarray(s["occluded"]) > 0
+        return occ if group == "occluded" else ~occ
+    sel = np.asarray(s["category"]) == ("mug" if group.startswith("mug") else group)
+    if group == "mug (handle visible)":
+        sel &= np.asarray(s["handle_visible"]).astype(bool)
+    return sel
+
+
 def instance_rates(samples: list[dict], metric: str, group: str | None = None) -> dict[int, tuple[str, float]]:
     """{instance: (category, success rate of `metric` over all samples of all the given seeds)}.
 
-    samples: one per seed, the arrays of samples.npz. group: only that category ("camera") or the mug group
-    "mug (handle visible)". Success is eval's: rotation < a degrees and translation < b cm (strict).
+    samples: one per seed, the arrays of samples.npz. group: see `group_mask` (empty when it is not recorded).
     """
-    deg, cm = DELTA_METRICS[metric]
     hits, counts, cats = {}, {}, {}
     for s in samples:
-        ok = (np.asarray(s["rot_deg"]) < deg) & (np.asarray(s["trans_cm"]) < cm)
-        sel = np.ones(len(ok), bool)
-        if group is not None:
-            cat = "mug" if group.startswith("mug") else group
-            sel = np.asarray(s["category"]) == cat
-            if group == "mug (handle visible)":
-                sel &= np.asarray(s["handle_visible"]).astype(bool)
+        ok, sel = success(s, metric), group_mask(s, group)
+        if sel is None:
+            return {}
         for i, c, k in zip(np.asarray(s["instance"])[sel], np.asarray(s["category"])[sel], ok[sel], strict=True):
             hits[int(i)] = hits.get(int(i), 0) + int(k)
             counts[int(i)] = counts.get(int(i), 0) + 1
             cats[int(i)] = str(c)
     return {i: (cats[i], hits[i] / counts[i]) for i in hits}
+
+
+def group_rate(s: dict, metric: str, group: str) -> float:
+    """One seed's success rate of `metric` in `group`, averaged over categories (eval's mean); NaN if empty."""
+    ok, sel = success(s, metric), group_mask(s, group)
+    if sel is None or not sel.any():
+        return float("nan")
+    cat = np.asarray(s["category"])[sel]
+    return float(np.mean([ok[sel][cat == c].mean() for c in np.unique(cat)]))
 
 
 def paired_bootstrap(arm: dict, base: dict, resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED) -> list[float]:
@@ -252,6 +298,47 @@ def paired_bootstrap(arm: dict, base: dict, resamples: int = RESAMPLES, seed: in
         boot += d[rng.integers(0, len(d), (resamples, len(d)))].mean(axis=1) / len(cats)
     lo, hi = np.percentile(boot, [2.5, 97.5])
     return [float(lo), float(mid), float(hi)]
+
+
+def seed_bootstrap(arm: list[dict], base: list[dict], metric: str, group: str | None = None,
+                   resamples: int = RESAMPLES, seed: int = BOOTSTRAP_SEED) -> list[float]:  # fmt: skip
+    """[lo, mid, hi]: the 95 % interval of (arm - base) that also resamples the training seeds.
+
+    arm, base: the per-seed sample arrays (samples.npz) of each arm. A resample first draws as many training
+    seeds as each arm has, with replacement (the same draw for both arms when they have the same number of seeds:
+    seed k of every arm sees the same batches), then instances within their category as `paired_bootstrap`
+    does; an instance's rate is its mean over the drawn seeds. This adds the spread between training runs, which
+    pooling the seeds hides (three seeds of one recipe differ by about 2 points). mid is the observed difference.
+    """
+    per = [[instance_rates([s], metric, group) for s in x] for x in (arm, base)]
+    common = sorted(set.intersection(*(set(r) for x in per for r in x))) if per[0] and per[1] else []
+    if not common:
+        return [float("nan")] * 3
+    cat_of = per[1][0]
+    cats = sorted({cat_of[i][0] for i in common})
+    rates = [np.array([[r[i][1] for i in common] for r in x]) for x in per]  # (seeds, instances) per arm
+    rng = np.random.default_rng(seed)
+    na, nb = len(rates[0]), len(rates[1])
+    draw_a = rng.integers(0, na, (resamples, na))
+    draw_b = draw_a if na == nb else rng.integers(0, nb, (resamples, nb))
+    diff = rates[0][draw_a].mean(1) - rates[1][draw_b].mean(1)  # (resamples, instances)
+    mid, boot = 0.0, np.zeros(resamples)
+    for c in cats:
+        cols = np.array([k for k, i in enumerate(common) if cat_of[i][0] == c])
+        mid += (rates[0][:, cols].mean(0) - rates[1][:, cols].mean(0)).mean() / len(cats)
+        pick = cols[rng.integers(0, len(cols), (resamples, len(cols)))]
+        boot += np.take_along_axis(diff, pick, 1).mean(1) / len(cats)
+    lo, hi = np.percentile(boot, [2.5, 97.5])
+    return [float(lo), float(mid), float(hi)]
+
+
+def is_real(*intervals) -> bool:
+    """A difference is real when every given [lo, mid, hi] excludes 0 on the same side and none is degenerate
+    (lo == hi: too few test instances, or seeds, to estimate a spread)."""
+    ivs = [iv for iv in intervals if iv is not None]
+    if not ivs or any(math.isnan(iv[1]) or not iv[2] > iv[0] for iv in ivs):
+        return False
+    return all(iv[0] > 0 for iv in ivs) or all(iv[2] < 0 for iv in ivs)
 
 
 def _mean_std(values: list[float]) -> tuple[float, float]:
@@ -298,20 +385,32 @@ def summarise(study: dict, runs: Path) -> dict:
             cat_mean[c], cat_std[c] = {}, {}
             for k in METRICS:
                 cat_mean[c][k], cat_std[c][k] = _mean_std([r["per_category"][c][k] for r in runs_])
+        groups = {g: {m: _mean_std([group_rate(x, m, g) for x in samples[name]]) for m in DELTA_METRICS}
+                  for g in GROUPS}  # fmt: skip
         arms[name] = {"doc": _doc(name), "seeds": per_seed, "mean": mean, "std": std,
-                      "per_category_mean": cat_mean, "per_category_std": cat_std}  # fmt: skip
+                      "per_category_mean": cat_mean, "per_category_std": cat_std,
+                      "groups": {g: {m: v[0] for m, v in d.items()} for g, d in groups.items()},
+                      "groups_std": {g: {m: v[1] for m, v in d.items()} for g, d in groups.items()}}  # fmt: skip
     deltas = {}
     if samples.get("full"):
         for name in arms:
             if name == "full" or not samples[name]:
                 continue
-            d = {m: paired_bootstrap(instance_rates(samples[name], m), instance_rates(samples["full"], m))
-                 for m in DELTA_METRICS}  # fmt: skip
-            d["fronts"] = {g: {m: paired_bootstrap(instance_rates(samples[name], m, g),
-                                                   instance_rates(samples["full"], m, g)) for m in DELTA_METRICS}
-                           for g in FRONTS}  # fmt: skip
+            a, f = samples[name], samples["full"]
+            d = {m: paired_bootstrap(instance_rates(a, m), instance_rates(f, m)) for m in DELTA_METRICS}
+            d["seeds"] = {m: seed_bootstrap(a, f, m) for m in DELTA_METRICS}
+            d["fronts"] = {g: {m: paired_bootstrap(instance_rates(a, m, g), instance_rates(f, m, g))
+                               for m in DELTA_METRICS} for g in GROUPS}  # fmt: skip
+            d["fronts_seeds"] = {g: {m: seed_bootstrap(a, f, m, g) for m in DELTA_METRICS} for g in GROUPS}
+            d["real"] = {m: is_real(d[m], d["seeds"][m]) for m in DELTA_METRICS}
             deltas[name] = d
-    return {"config": study, "arms": arms, "deltas": deltas}
+    small = []
+    if any(samples.values()):
+        first = next(x for x in samples.values() if x)[0]
+        inst, cat = np.asarray(first["instance"]), np.asarray(first["category"])
+        small = [f"{c} ({len(np.unique(inst[cat == c]))})" for c in np.unique(cat)
+                 if len(np.unique(inst[cat == c])) < MIN_INSTANCES]  # fmt: skip
+    return {"config": study, "arms": arms, "deltas": deltas, "small_categories": small}
 
 
 def _doc(name: str) -> str:
@@ -338,7 +437,7 @@ def format_markdown(summary: dict) -> str:
     """The tables of ablation.md: per arm mean ± std over seeds (percent), then the deltas against full."""
     c, arms = summary["config"], summary["arms"]
     lines = [f"# Ablation: {c['steps']} steps, batch {c['batch_size']}, trained on {c['data']}, scored on the "
-             f"{c['n_test']} test samples of {c['test_data']}", "",
+             f"{c['n_test']} {c.get('split', 'test')} samples of {c['test_data']}", "",
              "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step (training) and wall (train "
              "and score) are the median run's.",
              "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | camera | laptop | mug (handle visible) "
@@ -353,12 +452,28 @@ def format_markdown(summary: dict) -> str:
         lines.append(f"| {name} | {len(a['seeds'])} | {_pm(m, s, '10deg5cm')} | {_pm(m, s, '5deg2cm')} | "
                      f"{_pm(m, s, 'IoU75')} | {_pm(m, s, 'VUS@10deg5cm')} | {' | '.join(fronts)} | {sil} | {psnr} | "
                      f"{step} | {wall} |")  # fmt: skip
-    lines += ["", "Arm minus full, points (fraction x 100), with the 95 % paired bootstrap interval over test "
-              f"instances ({c['resamples']:,} resamples, seed {c['bootstrap_seed']}, seeds pooled); **real** = the "
-              "interval excludes 0.", "", "| arm | what it changes | 10deg5cm | 5deg2cm | camera 5deg2cm | "
-              "laptop 5deg2cm | mug (handle visible) 5deg2cm |", "|" + "---|" * 7]  # fmt: skip
+    if any("groups" in a for a in arms.values()):
+        lines += ["", "5deg2cm per group (mean ± std over seeds, percent; each group's mean over its categories):", "",
+                  "| arm | " + " | ".join(GROUPS) + " |", "|" + "---|" * (len(GROUPS) + 1)]  # fmt: skip
+        for name, a in arms.items():
+            if "groups" in a:
+                cells = [_pm(a["groups"][g], a["groups_std"][g], "5deg2cm") for g in GROUPS]
+                lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    small = summary.get("small_categories")
+    if small:
+        lines += ["", f"**Too few test instances for an interval** in {', '.join(small)}: a bootstrap over so few "
+                  "instances has (almost) no spread, and no difference is called real from it."]  # fmt: skip
+    lines += ["", "Arm minus full, points (fraction x 100). Two 95 % bootstrap intervals for each difference: "
+              f"**p**, paired over test instances with the seeds pooled, and **s**, which also resamples the training "
+              f"seeds ({c['resamples']:,} resamples each, seed {c['bootstrap_seed']}); **real** = both exclude 0 on "
+              "the same side.", "",
+              "| arm | what it changes | 10deg5cm | 5deg2cm | IoU75 | camera 5deg2cm | laptop 5deg2cm | "
+              "mug (handle visible) 5deg2cm | occluded 5deg2cm | unoccluded 5deg2cm |", "|" + "---|" * 10]  # fmt: skip
     for name, d in summary["deltas"].items():
-        cells = [_delta(d[m]) for m in DELTA_METRICS] + [_delta(d["fronts"][g]["5deg2cm"]) for g in FRONTS]
+        seeds = d.get("seeds", {})
+        cells = [_delta(d[m], seeds.get(m)) for m in DELTA_METRICS]
+        cells += [_delta(d["fronts"][g]["5deg2cm"], d.get("fronts_seeds", {}).get(g, {}).get("5deg2cm"))
+                  if g in d["fronts"] else "" for g in GROUPS]  # fmt: skip
         lines.append(f"| {name} | {arms[name]['doc']} | " + " | ".join(cells) + " |")
     if any(k in summary["deltas"] for k in PAPER_TABLE2):
         lines += ["", "Beside the paper's Table 2 (10deg5cm, points; the paper's datasets and scale, ours in miniature):",
@@ -371,12 +486,15 @@ def format_markdown(summary: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _delta(iv: list[float]) -> str:
+def _delta(iv: list[float], seeds: list[float] | None = None) -> str:
+    """'mid [lo, hi]' in points, with the seed-resampling interval after it when given; **real** per `is_real`."""
     lo, mid, hi = iv
     if math.isnan(mid):
         return ""
-    real = " **real**" if lo > 0 or hi < 0 else ""
-    return f"{100 * mid:+.1f} [{100 * lo:+.1f}, {100 * hi:+.1f}]{real}"
+    text = f"{100 * mid:+.1f} p[{100 * lo:+.1f}, {100 * hi:+.1f}]"
+    if seeds is not None and not math.isnan(seeds[1]):
+        text += f" s[{100 * seeds[0]:+.1f}, {100 * seeds[2]:+.1f}]"
+    return text + (" **real**" if is_real(iv, seeds) else "")
 
 
 def plot_summary(summary: dict, path) -> None:
@@ -417,7 +535,7 @@ def plot_summary(summary: dict, path) -> None:
         ax.set_ylabel("points")
         ax.legend(fontsize=7, loc="lower left")
     c = summary["config"]
-    fig.suptitle(f"Ablation: {c['steps']} steps, batch {c['batch_size']}, test split of {c['test_data']} "
+    fig.suptitle(f"Ablation: {c['steps']} steps, batch {c['batch_size']}, {c.get('split', 'test')} split of {c['test_data']} "
                  "(dots: seeds; bars: their mean)")  # fmt: skip
     with atomic_write(Path(path)) as f:
         fig.savefig(f, format="png")
@@ -562,6 +680,9 @@ def main(argv=None) -> int:
     ap.add_argument("--test-data", default=None,
                     help="dataset holding the test/ split to score on (default: --data)")  # fmt: skip
     ap.add_argument("--out", default="runs/ablation", help="where ablation.json/.md/.png go (default %(default)s)")
+    ap.add_argument("--split", default="test", choices=("test", "val"),
+                    help="the split of --test-data that scores the arms: test (the verdict) or val (screening; "
+                         "choose there, report on test; default %(default)s)")  # fmt: skip
     ap.add_argument("--runs", default=None, help="where the run folders go (default: OUT/runs)")
     ap.add_argument("--arms", default="full,no_field,no_semantic,no_text,text_cross1,no_render,nocs_pose",
                     help="comma-separated arms (default %(default)s); see the module docstring")  # fmt: skip
@@ -614,15 +735,16 @@ def main(argv=None) -> int:
             per_arm[name] = [k for k in per_arm[name] if k in per_arm[spec["base"]]]
     data = Path(a.data)
     test_data = Path(a.test_data) if a.test_data else data
-    for split, root in (("train", data), ("val", data), ("test", test_data)):
+    for split, root in (("train", data), ("val", data), (a.split, test_data)):
         if not (root / split / "meta.json").exists():
             fix = ("make one with `python -m legau_min make-data --out DIR --test-instances-per-category 10 ...` "
                    "or name one with --test-data") if split == "test" else "make one with `python -m legau_min make-data`"  # fmt: skip
             raise MissingFile(f"{root} has no {split} split ({root / split / 'meta.json'} is missing); {fix}")
     out = Path(a.out)
     runs = Path(a.runs) if a.runs else out / "runs"
-    n_test = json.loads((test_data / "test" / "meta.json").read_text()).get("n_samples")
-    study = {"config": a.config, "data": str(data), "test_data": str(test_data), "n_test": n_test, "steps": a.steps,
+    n_test = json.loads((test_data / a.split / "meta.json").read_text()).get("n_samples")
+    study = {"config": a.config, "data": str(data), "test_data": str(test_data), "split": a.split, "n_test": n_test,
+             "steps": a.steps,
              "batch_size": a.batch_size, "val_samples": a.val_samples, "arms": arms, "seeds": per_arm,
              "resamples": RESAMPLES, "bootstrap_seed": BOOTSTRAP_SEED, "threads_per_run": 1, "parallel": a.parallel,
              "runs": str(runs), "recipe": f"train.TrainConfig defaults, config {a.config} (small: the shipped recipe)"}  # fmt: skip

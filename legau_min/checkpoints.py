@@ -28,12 +28,17 @@ CKPT_VERSION = 3  # bump when the file layout or the model changes: older files 
 RETRAIN = (
     "python -m legau_min train --config small --data data/legau_small --out runs/legau_small --steps 5000 --threads 1"
 )
+ADDED_SWITCHES = {"nocs_from_field": False, "pose_reads_field": False}
+"""Config fields added after version 3 whose value in an older file is known: the switches were off (they add
+modules; a file without them has none), so a missing one takes this value instead of failing."""
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"
 
 
 def config_from_dict(cls, d: dict, what: str, path):
     """Rebuild a dataclass from its saved `asdict` (lists back to tuples); a clear error for unknown fields."""
     known = {f.name for f in fields(cls)}
+    if cls is Config:
+        d = {**{k: v for k, v in ADDED_SWITCHES.items() if k not in d}, **d}
     unknown, missing = sorted(set(d) - known), sorted(known - set(d))
     if unknown:
         raise BadFile(
@@ -113,6 +118,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
             f"{path}: its weights do not fit the model its config describes (written by another version of "
             f"model.py?); retrain it. Details: {' '.join(str(e).split())[:400]}"
         ) from e
+    model.recommended_refine = blob.get("refine")  # refine.RECORD_KEY: what `--refine auto` uses (tune-refine)
     return model.eval(), blob
 
 

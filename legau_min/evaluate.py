@@ -32,6 +32,7 @@ from __future__ import annotations
 import json
 import time
 import warnings
+from dataclasses import asdict
 from functools import lru_cache
 from pathlib import Path
 
@@ -43,6 +44,7 @@ from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, re
 from .errors import ArgumentParser, BadInput, check_int
 from .files import atomic_write
 from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
+from .refine import refine_arg, resolve_refine
 
 TABLE_KEYS = ["AUC@IoU25", "AUC@IoU50", "AUC@IoU75", "VUS@5deg2cm", "VUS@5deg5cm", "VUS@10deg2cm", "VUS@10deg5cm"]
 """The paper's table columns (Omni6DPose layout)."""
@@ -590,8 +592,9 @@ def main(argv=None) -> int:
                     help="split to score: train, val (default, held-out shapes) or test (held-out shapes nobody "
                          "tunes on; make-data --test-instances-per-category writes it)")  # fmt: skip
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"], help="regressed pose or NOCS + Umeyama")
-    ap.add_argument("--refine", type=int, default=0,
-                    help="test-time refinement steps through the field (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
+    ap.add_argument("--refine", type=refine_arg, default=0,
+                    help="test-time refinement steps N through the field, or 'auto': the checkpoint's recommended "
+                         "refinement (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
     ap.add_argument("--json", default=None, help="write the JSON here (and the markdown tables beside it, .md)")
     ap.add_argument("--max-samples", type=int, default=None,
                     help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip
@@ -624,7 +627,6 @@ def main(argv=None) -> int:
     check_int(a.batch_size, "--batch-size", 1)
     check_int(a.threads, "--threads", 1)
     check_int(a.samples, "--samples", 1)
-    check_int(a.refine, "--refine", 0)
     torch.set_num_threads(a.threads)
     device = resolve_device(a.device)
     ds = None
@@ -634,8 +636,7 @@ def main(argv=None) -> int:
         find_frames(a.nocs_dir)  # before the checkpoint: a wrong folder fails fast
         K = _four_floats(a.intrinsics, "--intrinsics") if a.intrinsics else None
         model, blob = load_checkpoint(a.checkpoint)
-        if a.refine and not model.cfg.use_field:
-            raise BadInput(f"--refine needs a model with a field (Gaussians to render); {a.checkpoint} has none")
+        a.refine = resolve_refine(a.refine, model, a.checkpoint)
         model = model.to(device)
         res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed, refine=a.refine)
         m = res.pop("meta")
@@ -663,8 +664,7 @@ def main(argv=None) -> int:
 
         paths = mesh_files(a.meshes)
     model, blob = load_checkpoint(a.checkpoint)
-    if a.refine and not model.cfg.use_field:
-        raise BadInput(f"--refine needs a model with a field (Gaussians to render); {a.checkpoint} has none")
+    a.refine = resolve_refine(a.refine, model, a.checkpoint)  # 0 or a RefineConfig
     model = model.to(device)  # read to the CPU (whatever device wrote it), then moved
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset
@@ -681,12 +681,13 @@ def main(argv=None) -> int:
         res = evaluate_indices(model, ds, idx, a.pose_from, None, a.batch_size, medoids, a.seed,
                                not a.no_field_metrics, a.refine)  # fmt: skip
         where = f"{len(idx)} samples of {ds.root}"
+    steps = a.refine.steps if a.refine else 0
     if a.refine:
         n = res["overall"]["n"]
-        print(f"refinement: {a.refine} steps, {1000 * res['refine_s'] / n:.0f} ms per crop (batches of {a.batch_size})")
-        where += f", refined {a.refine} steps"
+        print(f"refinement: {steps} steps, {1000 * res['refine_s'] / n:.0f} ms per crop (batches of {a.batch_size})")
+        where += f", refined {steps} steps"
     res["meta"] = {"checkpoint": str(a.checkpoint), "step": blob["step"], "data": where, "pose_from": a.pose_from,
-                   "refine": a.refine}  # fmt: skip
+                   "refine": steps, "refine_config": asdict(a.refine) if a.refine else None}  # fmt: skip
     return _report(res, a, blob, where)
 
 
@@ -703,3 +704,68 @@ def _report(res: dict, a, blob: dict, where: str) -> int:
 __all__ = ["FIELD_KEYS", "METRIC_KEYS", "TABLE_KEYS", "canonical_medoid_surfaces", "evaluate_batches",
            "evaluate_indices", "field_view_metrics", "flat_colour_views", "format_tables", "masked_psnr",
            "medoid_surfaces", "predict_batch", "silhouette_iou", "summarise", "write_results"]  # fmt: skip
+
+
+def tune_refine_main(argv=None) -> int:
+    """`python -m legau_min tune-refine`: score refinement settings on the val split and (--write) record the best
+    in the checkpoint, for `--refine auto`."""
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint, read_checkpoint
+    from .data import LegauDataset
+    from .refine import KINDS, NO_FIELD, RECORD_KEY, RefineConfig, choose
+
+    ap = ArgumentParser(prog="python -m legau_min tune-refine", description=tune_refine_main.__doc__)
+    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
+    ap.add_argument("--data", default="data/legau_small", help="dataset with the split (default %(default)s)")
+    ap.add_argument("--split", default="val", help="choose on this split (default %(default)s; never test)")
+    ap.add_argument("--steps", default="10,20", help="refinement steps to try for each kind (default %(default)s)")
+    ap.add_argument("--kinds", default="all",
+                    help="comma-separated indices into the kinds (0-based, " + "; ".join(
+                        f"{i}: {k}" for i, k in enumerate(KINDS)) + ") or all (default)")  # fmt: skip
+    ap.add_argument("--write", action="store_true", help="record the chosen refinement in the checkpoint")
+    a = ap.parse_args(argv)
+    if a.split == "test":
+        raise BadInput("tune-refine chooses on val: the test split is for reporting, never for choosing")
+    steps = [int(x) for x in a.steps.split(",") if x.strip()]
+    for n in steps:
+        check_int(n, "--steps", 1)
+    kinds = list(KINDS) if a.kinds == "all" else [list(KINDS)[int(i)] for i in a.kinds.split(",")]
+    torch.set_num_threads(1)
+    model, blob = load_checkpoint(a.checkpoint)
+    if not model.cfg.use_field:
+        raise BadInput(NO_FIELD.format(what=a.checkpoint))
+    ds = LegauDataset(a.data, a.split)
+    medoids = canonical_medoid_surfaces()
+    occluded = np.asarray(ds.arrays["occluded"]) > 0
+    results = {}
+    candidates = [("none", None)] + [(f"{k}, N={n}", RefineConfig(steps=n, **KINDS[k])) for k in kinds for n in steps]
+    print(f"{a.checkpoint} on the {len(ds)} {a.split} samples of {a.data}, 1 thread")
+    print("| refinement | 5deg2cm | 10deg5cm | IoU75 | camera | laptop | mug (handle visible) | occluded | ms/crop |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, rc in candidates:
+        t0 = time.perf_counter()
+        res = evaluate_indices(model, ds, np.arange(len(ds)), "head", None, 32, medoids, 0, False,
+                               **({"refine": rc} if rc else {}))  # fmt: skip
+        o, pc, per = res["overall"], res["per_category"], res["per_sample"]
+        ok = (per["rot_deg"] < 5) & (per["trans_cm"] < 2)
+        r = {"5deg2cm": o["5deg2cm"], "10deg5cm": o["10deg5cm"], "IoU75": o["IoU75"],
+             "fronts": {g: pc[g]["5deg2cm"] for g in ("camera", "laptop", "mug (handle visible)") if g in pc},
+             "occluded_5deg2cm": float(ok[occluded[per["index"]]].mean()), "steps": rc.steps if rc else 0,
+             "config": asdict(rc) if rc else None,
+             "ms_per_crop_batched": 1000 * res.get("refine_s", 0.0) / len(ds), "wall_s": time.perf_counter() - t0}  # fmt: skip
+        results[name] = r
+        fr = " | ".join(f"{100 * v:.1f}" for v in r["fronts"].values())
+        print(f"| {name} | {100 * r['5deg2cm']:.1f} | {100 * r['10deg5cm']:.1f} | {100 * r['IoU75']:.1f} | {fr} | "
+              f"{100 * r['occluded_5deg2cm']:.1f} | {r['ms_per_crop_batched']:.0f} |", flush=True)  # fmt: skip
+    best = choose(results)
+    rule = ("the highest val 5deg2cm among the settings whose IoU75 is not below the unrefined pose's; none if "
+            "no setting beats it")  # fmt: skip
+    print(f"chosen: {best} ({rule})")
+    if a.write:
+        record = {"config": results[best]["config"] or asdict(RefineConfig(steps=0)), "chosen": best, "rule": rule,
+                  "chosen_on": f"{a.split} split of {a.data} ({len(ds)} samples)", "candidates": results}  # fmt: skip
+        blob = read_checkpoint(a.checkpoint)
+        blob[RECORD_KEY] = json.loads(json.dumps(record))
+        with atomic_write(a.checkpoint) as f:
+            torch.save(blob, f)
+        print(f"wrote the recommendation into {a.checkpoint}: `--refine auto` = {best}")
+    return 0

@@ -35,6 +35,41 @@ def atomic_write(path, mode: str = "wb"):
         raise
 
 
+def _existing_ancestor(path: Path) -> Path:
+    p = path.absolute()
+    while not p.exists() and p != p.parent:
+        p = p.parent
+    return p
+
+
+def check_writable_dir(folder, option: str) -> None:
+    """BadInput now, before any work, unless `folder` is (or can be created as) a writable directory. Nothing
+    is created: a run that fails later leaves no empty folder behind."""
+    from .errors import BadInput
+
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise BadInput(f"{option} {folder} is a file, not a folder: give a folder path")
+    base = _existing_ancestor(folder)
+    if not base.is_dir():
+        raise BadInput(f"{option} {folder}: {base} is a file, so the folder cannot be made there")
+    if not os.access(base, os.W_OK | os.X_OK):
+        raise BadInput(f"{option} {folder}: {base} is not writable; choose a folder you can write to")
+
+
+def check_writable_file(path, option: str) -> None:
+    """BadInput now unless the file `path` can be written (its folder is, or can be made, writable; it is not a
+    folder itself)."""
+    from .errors import BadInput
+
+    path = Path(path)
+    if path.is_dir() or str(path).endswith(os.sep):
+        raise BadInput(f"{option} {path} is a folder: give a file name, e.g. {path / 'out.json'}")
+    if path.exists() and not os.access(path, os.W_OK):
+        raise BadInput(f"{option} {path} exists and is not writable; choose another file")
+    check_writable_dir(path.parent, option)
+
+
 def read_tagged(path, fmt: str, version: int, what: str, fix: str) -> dict:
     """torch.load a legau_min file (weights only) and check its format tag and version.
 

@@ -440,6 +440,7 @@ class LossWeights:
     anchor: float = 10.0  # on the L1 from a shell Gaussian's mean to the surface in its cell (not in the paper)
     render_to_trunk: float = 0.01  # factor on the rendered terms' gradient in the shared trunk (1 = paper's sum)
     shape_to_trunk: float = 0.01  # factor on the 3D terms' gradient in the shared trunk (occupancy, anchor)
+    geometry_to_trunk: float | None = None  # factor for the rendered depth and silhouette (None: render_to_trunk)
     # --- options (not weights) ---
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
     feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)

@@ -107,6 +107,9 @@ class Config:
     # --- heads ---
     head_hidden: int = 64  # hidden width of the NOCS head
     pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
+    # --- couplings of the field to pose (need use_field; see LEGAU.forward) ---
+    nocs_from_field: bool = False  # a second NOCS pass reads the decoded planes at the first NOCS estimate
+    pose_reads_field: bool = False  # the pose head reads the decoded planes over the whole cube, hidden side too
 
     @property
     def n_local(self) -> int:
@@ -156,6 +159,8 @@ class Config:
             raise ValueError(f"Config.n_interp must be in [1, plane_res**2 = {self.n_local}], got {self.n_interp}")
         if len(self.gaussian_grid) != 3 or min(self.gaussian_grid) < 1:
             raise ValueError(f"Config.gaussian_grid must be three positive counts, got {self.gaussian_grid}")
+        if (self.nocs_from_field or self.pose_reads_field) and not self.use_field:
+            raise ValueError("Config.nocs_from_field and pose_reads_field read the field: they need use_field=True")
         f = self.plane_upsample
         if not (isinstance(f, int) and f in (1, 2, 4, 8)):
             raise ValueError(f"Config.plane_upsample must be 1, 2, 4 or 8 (x2 pixel-shuffle stages), got {f!r}")
@@ -633,15 +638,21 @@ class GaussianDecoder(nn.Module):
         if self.n_feat:
             nn.init.normal_(self.out.weight[-self.n_feat :], std=0.1)
 
+    def planes(self, plane_tokens: torch.Tensor) -> torch.Tensor:
+        """The decoded planes that eq. 2 reads: (B, 3, R, R, C) refined tokens -> (B, 3, R', R', C_F), channels last,
+        R' = R plane_upsample (projected to C_F, then each `PlaneUpsample` stage). The couplings read them too."""
+        planes = self.to_planes(plane_tokens)  # (B, 3, R, R, C_F)
+        for up in self.upsample:  # (B, 3, R', R', C_F) -> (B, 3, 2R', 2R', C_F), each plane on its own
+            planes = up(planes)
+        return planes
+
     def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None, points=None) -> dict:
         """plane_tokens (B, 3, R, R, C); base_colour (B, 3) in (0, 1) or None: the colour every Gaussian starts from
         (the observed points' mean colour, Config.colour_from_points), else grey 0.5; points (with
         `field_from_points`): (xyz (B, N, 3) the points' predicted canonical positions, feats (B, N, 2C + 3))."""
         cfg = self.cfg
         B = plane_tokens.shape[0]
-        planes = self.to_planes(plane_tokens)  # (B, 3, R, R, C_F)
-        for up in self.upsample:  # (B, 3, R', R', C_F) -> (B, 3, 2R', 2R', C_F), each plane on its own
-            planes = up(planes)
+        planes = self.planes(plane_tokens)
         if cfg.field_from_points:
             if points is None:
                 raise ValueError(
@@ -681,14 +692,30 @@ class NOCSHead(nn.Module):
     forward(point_tokens (B, N, C) refined tokens interpolated to the points, point_feats (B, N, C) the
     pre-transformer fused features (skip connection: the tokens are coarse, the points are not))
     -> nocs (B, N, 3), 0.5 + MLP(.), so the untrained head predicts the cube's centre.
+
+    With `Config.nocs_from_field` (a coupling of the field to the correspondence, the paper's "participates in
+    fusion" made concrete): `correct(nocs, point_tokens, point_feats, planes)` reads the decoded planes at each
+    point's first estimate (`sample_triplane` at nocs - 0.5, the position without its gradient: the field says
+    what the canonical shape holds there, and the correction, not the sampling position, learns from it) and adds
+    MLP([token, feature, field]) to the estimate. Its last layer starts at zero, so the untrained second pass
+    returns the first. The NOCS loss reaches the planes, and through them the trunk's plane tokens, at full weight.
     """
 
     def __init__(self, cfg: Config):
         super().__init__()
         self.mlp = mlp([2 * cfg.width, cfg.head_hidden, cfg.head_hidden, 3])
+        if cfg.nocs_from_field:
+            self.second = mlp([2 * cfg.width + cfg.plane_channels, cfg.head_hidden, cfg.head_hidden, 3])
+            nn.init.zeros_(self.second[-1].weight)
+            nn.init.zeros_(self.second[-1].bias)
 
     def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
         return 0.5 + self.mlp(torch.cat([point_tokens, point_feats], -1))
+
+    def correct(self, nocs, point_tokens, point_feats, planes) -> torch.Tensor:
+        """nocs (B, N, 3) first estimate; planes (B, 3, R', R', C_F) decoded, channels last -> nocs (B, N, 3)."""
+        f = sample_triplane(planes.permute(0, 1, 4, 2, 3), nocs.detach() - 0.5)  # (B, N, C_F)
+        return nocs + self.second(torch.cat([point_tokens, point_feats, f], -1))
 
 
 class PoseHead(nn.Module):
@@ -711,7 +738,15 @@ class PoseHead(nn.Module):
     12 numbers. rot6d = raw + (1, 0, 0, 0, 1, 0), the identity's 6D, so decoding never starts from a near-zero
     vector; dt and ds (network units) start at exactly zero. The model turns them into
     t = centroid + point_scale dt and size = mean_size + point_scale ds.
+
+    With `Config.pose_reads_field` (a coupling for partial views: the field holds the whole canonical shape, the
+    points only its visible side), `field` (B, 3, R', R', C_F), the decoded planes, is read at the FIELD_READ^3
+    centres of a regular grid over the whole cube; MLP([feature, centre]) per centre is max- and mean-pooled and
+    added, through a linear layer that starts at zero, to the pooled point features. The pose loss reaches the
+    planes at full weight.
     """
+
+    FIELD_READ = 4  # the field is read at 4^3 = 64 centres of the canonical cube
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -723,12 +758,29 @@ class PoseHead(nn.Module):
         nn.init.zeros_(self.out[-1].weight[6:])
         nn.init.zeros_(self.out[-1].bias[6:])
         self.register_buffer("rot6d_identity", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), persistent=False)
+        if cfg.pose_reads_field:
+            g = self.FIELD_READ
+            a = (torch.arange(g) + 0.5) / g - 0.5
+            centres = torch.stack(torch.meshgrid(a, a, a, indexing="ij"), -1).view(-1, 3)  # (64, 3), x slowest
+            self.register_buffer("read_centres", centres, persistent=False)
+            self.register_buffer("read_weights", interp_matrix(a, cfg.plane_res * cfg.plane_upsample), persistent=False)
+            self.from_field = mlp([cfg.plane_channels + 3, H, 2 * H], norm=False)
+            self.field_mix = nn.Linear(4 * H, 4 * H)
+            nn.init.zeros_(self.field_mix.weight)
+            nn.init.zeros_(self.field_mix.bias)
 
-    def forward(self, tokens, interp, nocs, points):
+    def forward(self, tokens, interp, nocs, points, field=None):
         f = interp @ self.from_tokens(tokens)  # (B, N, 2H)
         f = f + self.from_nocs(nocs - 0.5) + self.from_points(points)
         f = F.silu(f)  # (B, N, 2H) = SiLU(mix(concat[MLP(tokens), MLP(NOCS), MLP(points)]))
-        raw = self.out(torch.cat([f.amax(1), f.mean(1)], -1))  # (B, 12)
+        pooled = torch.cat([f.amax(1), f.mean(1)], -1)  # (B, 4H)
+        if field is not None:  # Config.pose_reads_field: (B, 3, R', R', C_F) decoded planes
+            W = self.read_weights
+            psi = sample_triplane_grid(field, (W, W, W)).flatten(1, 3)  # (B, 64, C_F), the whole cube
+            c = self.read_centres.expand(len(psi), -1, -1)
+            g = F.silu(self.from_field(torch.cat([psi, c], -1)))  # (B, 64, 2H)
+            pooled = pooled + self.field_mix(torch.cat([g.amax(1), g.mean(1)], -1))
+        raw = self.out(pooled)  # (B, 12)
         return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
 
 
@@ -941,7 +993,14 @@ class LEGAU(nn.Module):
         # NOCS and pose
         point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
         nocs = self.nocs_head(point_tokens, point_feats)
-        rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
+        decoded = None  # the decoded planes, when a coupling reads them (the NOCS and pose losses reach them fully)
+        if cfg.nocs_from_field or cfg.pose_reads_field:
+            decoded = self.gaussians.planes(x[:, : 3 * M].view(B, 3, R, R, -1))
+        extras = {}
+        if cfg.nocs_from_field:
+            extras["nocs_first"] = nocs  # (B, N, 3) the first pass; training supervises both
+            nocs = self.nocs_head.correct(nocs, point_tokens, point_feats, decoded)
+        rot6d, dt, ds = self.pose_head(local, interp, nocs, p, decoded if cfg.pose_reads_field else None)
         out = LEGAUOutput(
             nocs=nocs,
             rot6d=rot6d,
@@ -950,6 +1009,7 @@ class LEGAU(nn.Module):
             size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
             local_tokens=local,
             local_index=centre_idx,
+            extras=extras,
         )
         if self.field is not None:
             out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)

@@ -33,6 +33,7 @@ import torch
 from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
 from .errors import ArgumentParser, BadInput, MissingFile
 from .files import atomic_write
+from .refine import refine_arg
 
 MIN_POINTS = 16  # fewest valid depth pixels in the mask that a prediction is attempted from
 MAX_DEPTH_M = 10.0  # a median depth above this inside the mask is not in metres (millimetres, most likely)
@@ -57,6 +58,7 @@ class Prediction:
     gaussians: dict | None  # means (K, 3), quats (K, 4), scales (K, 3), opacities (K,), colors (K, 3),
     # features (K, C_f) or None, all canonical; None when the model has no field
     crop: dict | None = None  # predict_frame only: the crop taken from the frame, {"x0", "y0", "side", "K"}
+    filter: dict | None = None  # predict_frame only: sensor.robust_point_mask's report (frame pixels kept, dropped)
     refine: int = 0  # test-time refinement steps through the field applied to the pose (0 = none)
     refined: bool = False  # the refinement moved the pose (False: the fit never improved, or refine = 0)
 
@@ -134,24 +136,25 @@ def check_inputs(rgb, depth, mask, K, category: str, check_principal_point: bool
     return rgb, depth, mask, K, cid
 
 
-def sample_points(depth, mask, K, n: int, seed=0):
+def sample_points(depth, mask, K, n: int, seed=0, warn: bool = True):
     """Back-project n mask pixels with valid depth -> points (n, 3), uv (n, 2), n_valid, n_dropped.
 
-    Invalid depth (NaN, inf, <= 0) inside the mask is dropped with a warning; fewer than MIN_POINTS valid
-    pixels is an error. Pixels are drawn without replacement when enough are valid, else with replacement.
+    Invalid depth (NaN, inf, <= 0) inside the mask is dropped with a warning (warn=False: the caller reports it);
+    fewer than MIN_POINTS valid pixels is an error. Pixels are drawn without replacement when enough are valid,
+    else with replacement.
     """
-    valid, n_dropped = _valid_pixels(depth, mask, stacklevel=4)
+    valid, n_dropped = _valid_pixels(depth, mask, stacklevel=4, warn=warn)
     rng = np.random.default_rng(seed)
     pix = rng.choice(valid, n, replace=len(valid) < n)
     pts, uv = backproject_pixels(depth, K, pix)
     return pts, uv, len(valid), n_dropped
 
 
-def _valid_pixels(depth, mask, stacklevel: int = 3) -> tuple[np.ndarray, int]:
+def _valid_pixels(depth, mask, stacklevel: int = 3, warn: bool = True) -> tuple[np.ndarray, int]:
     """Flat indices of the mask pixels with a valid depth, and how many mask pixels were dropped (warned)."""
     valid = mask & np.isfinite(depth) & (depth > 0)
     n_dropped = int(mask.sum() - valid.sum())
-    if n_dropped:
+    if n_dropped and warn:
         warnings.warn(f"dropped {n_dropped} of {int(mask.sum())} mask pixels with NaN, inf or non-positive depth",
                       stacklevel=stacklevel)  # fmt: skip
     pix = np.flatnonzero(valid)
@@ -186,25 +189,31 @@ def load_model(model_or_path):
 
 @torch.no_grad()
 def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head", seed: int = 0,
-            check_principal_point: bool = True, refine: int = 0) -> Prediction:  # fmt: skip
+            check_principal_point: bool = True, refine=0, point_mask=None) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of the object in one RGB-D crop (see the module docstring).
 
     model: a LEGAU module or a checkpoint path; rgb (H, W, 3) uint8 or float [0, 1]; depth (H, W) metres (0 or
     NaN = no measurement); mask (H, W) bool; K (3, 3) crop intrinsics; category: a registry name.
     pose_from: "head" or "nocs". seed: which points are drawn (and the RANSAC of pose_from="nocs").
     check_principal_point: see check_inputs (predict_frame turns it off for the crops it makes).
-    refine: steps of test-time refinement through the field (refine.refine_pose: the crop's own Gaussians
-    rendered at the pose and matched to its mask; 0 = none). A model without a field refuses refine > 0.
+    refine: test-time refinement through the field (refine.refine_pose: the crop's own Gaussians rendered at the
+    pose and matched to the crop): N steps, a refine.RefineConfig, or "auto" (the checkpoint's recommendation,
+    `refine.resolve_refine`); 0 = none. A model without a field refuses all but 0.
+    point_mask: (H, W) bool, the pixels the points are drawn from (default: the mask's pixels with a valid depth;
+    predict_frame passes the pixels its sensor filter kept, while the mask still frames the crop and is what
+    refinement compares with).
     """
     from .geometry import pose_from_nocs
 
     if pose_from not in ("head", "nocs"):
         raise BadInput(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
+    from .refine import resolve_refine
+
     model = load_model(model)
-    if refine and not model.cfg.use_field:
-        raise BadInput("--refine needs a model with a field (Gaussians to render); this one has use_field=False")
+    refine = resolve_refine(refine, model)  # 0 or a RefineConfig
     rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
-    pts, uv, n_valid, n_dropped = sample_points(depth, mask, K, model.cfg.n_points, seed)
+    pool = mask if point_mask is None else np.asarray(point_mask, bool) & mask
+    pts, uv, n_valid, n_dropped = sample_points(depth, pool, K, model.cfg.n_points, seed, warn=point_mask is None)
     batch = _crop_batch(rgb, pts[None], uv[None], cid)
     out = outputs_to_cpu(model(batch_to(batch, module_device(model))))  # the model may sit on a GPU
     nocs = out.nocs[0].double().numpy()
@@ -215,7 +224,7 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
         R, t, size, _, _ = pose_from_nocs(np.clip(nocs, 0.0, 1.0), pts, seed=seed)
     refined = False
     if refine:
-        from .refine import RefineConfig, refine_pose
+        from .refine import refine_pose
 
         def one(a):  # a batch of one, float32
             return torch.as_tensor(np.asarray(a), dtype=torch.float32)[None]
@@ -223,7 +232,7 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
         d = np.nan_to_num(np.asarray(depth, np.float64), nan=0.0, posinf=0.0, neginf=0.0)
         obs = SimpleNamespace(depth=one(np.clip(d, 0, None))[None], mask=torch.as_tensor(np.asarray(mask, bool))[None, None],
                               K=one(K))  # fmt: skip
-        r = refine_pose(out, obs, one(R), one(t), one(size), RefineConfig(steps=int(refine)))
+        r = refine_pose(out, obs, one(R), one(t), one(size), refine)
         R, t, size = (r[k][0].double().numpy() for k in ("R", "t", "size"))
         refined = bool(r["improved"][0])
     g = None
@@ -231,7 +240,7 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
         g = {k: (getattr(out, k)[0].numpy() if getattr(out, k) is not None else None)
              for k in ("means", "quats", "scales", "opacities", "colors", "features")}  # fmt: skip
     return Prediction(category, np.asarray(R), np.asarray(t), np.asarray(size), pose_from, nocs, pts, uv,
-                      n_valid, n_dropped, g, refine=int(refine), refined=refined)  # fmt: skip
+                      n_valid, n_dropped, g, refine=refine.steps if refine else 0, refined=refined)  # fmt: skip
 
 
 def _crop_batch(rgb, pts, uv, cid: int) -> SimpleNamespace:
@@ -301,9 +310,9 @@ def crop_box(mask: np.ndarray, context: float = CROP_CONTEXT) -> tuple[float, fl
     return (x_lo + x_hi) / 2 - side / 2, (y_lo + y_hi) / 2 - side / 2, float(side)
 
 
-def crop_frame(rgb, depth, mask, K, size: int = 64, context: float = CROP_CONTEXT) -> dict:
+def crop_frame(rgb, depth, mask, K, size: int = 64, context: float = CROP_CONTEXT, point_mask=None) -> dict:
     """Cut the crop_box square out of a full frame and resize it to size x size -> {"rgb", "depth", "mask", "K",
-    "x0", "y0", "side"}.
+    "x0", "y0", "side"}, and "point_mask" when one is given (cut the same way).
 
     rgb (H, W, 3), depth (H, W) metres, mask (H, W) bool, K (3, 3) of the frame in this project's convention
     (pixel centres at i + 0.5). Every output pixel takes the frame pixel under its centre (nearest neighbour):
@@ -321,7 +330,7 @@ def crop_frame(rgb, depth, mask, K, size: int = 64, context: float = CROP_CONTEX
     cols, rows = np.floor(x0 + centres).astype(np.int64), np.floor(y0 + centres).astype(np.int64)
     inside = ((rows >= 0) & (rows < H))[:, None] & ((cols >= 0) & (cols < W))[None, :]
     r, c = rows.clip(0, H - 1)[:, None], cols.clip(0, W - 1)[None, :]
-    return {
+    out = {
         "rgb": np.where(inside[..., None], rgb[r, c], 0).astype(rgb.dtype),
         "depth": np.where(inside, depth[r, c], 0.0),
         "mask": inside & mask[r, c],
@@ -330,6 +339,9 @@ def crop_frame(rgb, depth, mask, K, size: int = 64, context: float = CROP_CONTEX
         "y0": float(y0),
         "side": float(side),
     }
+    if point_mask is not None:
+        out["point_mask"] = inside & np.asarray(point_mask, bool)[r, c]
+    return out
 
 
 def opencv_to_ours(K) -> np.ndarray:
@@ -399,8 +411,14 @@ def frame_inputs(rgb, depth, mask, K, depth_scale: float = 1.0, instance: int | 
 
 def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: float = 1.0,
                   instance: int | None = None, k_convention: str = "opencv", pose_from: str = "head", seed: int = 0,
-                  crop_size: int = 64, context: float = CROP_CONTEXT, refine: int = 0) -> Prediction:  # fmt: skip
+                  crop_size: int = 64, context: float = CROP_CONTEXT, refine=0, robust: bool = True) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of one object in a full RGB-D frame.
+
+    The points come only from the mask's pixels that pass the sensor filter (sensor.robust_point_mask: valid
+    depth, outside a 3 px band along the mask's edge, depth-connected to the object); `filter` reports how many
+    frame pixels each rule dropped. The whole mask still frames the crop and is what refinement compares with.
+    robust=False turns the filter off (every mask pixel with a valid depth is a point: what bench-robust
+    compares against).
 
     The inputs follow the sensors' conventions (frame_inputs: uint8/uint16/float rgb, depth x depth_scale in
     metres, a 0/1, 0/255 or instance-id mask with `instance`, K in the OpenCV convention by default). The
@@ -410,16 +428,23 @@ def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: flo
     camera, metres (the crop is the same camera, so no change of frame is needed). refine: as in `predict`. `crop` holds x0, y0, side
     (frame pixels, pixel (i, j) covering [i, i + 1) x [j, j + 1)) and the crop's K (this project's convention).
     """
+    from .sensor import robust_point_mask
+
     rgb, depth, mask, K = frame_inputs(rgb, depth, mask, K, depth_scale, instance, k_convention)
     check_depth_units(depth, mask)
-    c = crop_frame(rgb, depth, mask, K, crop_size, context)
+    if robust:
+        keep, report = robust_point_mask(depth, mask, K, category)  # the pixels that may become points (sensor.py)
+    else:
+        keep, report = mask, None
+    c = crop_frame(rgb, depth, mask, K, crop_size, context, point_mask=keep)
     pp_sides = float(np.hypot(c["K"][0, 2] - crop_size / 2, c["K"][1, 2] - crop_size / 2)) / crop_size
     if pp_sides > MAX_PP_SIDES:  # not an error here (the K is ours), but outside what the model was trained on
         warnings.warn(f"the object is {pp_sides:.1f} crop sides off the optical axis (training crops: at most "
                       "2.7): small and far from the image centre, outside the training distribution", stacklevel=2)  # fmt: skip
     pred = predict(model, c["rgb"], c["depth"], c["mask"], c["K"], category, pose_from=pose_from, seed=seed,
-                   check_principal_point=False, refine=refine)  # fmt: skip
+                   check_principal_point=False, refine=refine, point_mask=c["point_mask"])  # fmt: skip
     pred.crop = {k: c[k] for k in ("x0", "y0", "side", "K")}
+    pred.filter = report
     return pred
 
 
@@ -670,15 +695,14 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-from", default="head", choices=["head", "nocs"],
                     help="the regressed pose (default) or NOCS + RANSAC Umeyama")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="which points are drawn, and the RANSAC's seed (default 0)")
-    ap.add_argument("--refine", type=int, default=0,
-                    help="test-time refinement steps through the field (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
+    ap.add_argument("--refine", type=refine_arg, default=0,
+                    help="test-time refinement steps N through the field, or 'auto': the checkpoint's recommended "
+                         "refinement (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
     ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
     add_device_arg(ap)
     a = ap.parse_args(argv)
-    if a.refine < 0:
-        raise BadInput(f"--refine must be an integer >= 0, got {a.refine}")
     torch.set_num_threads(1)
     device = resolve_device(a.device)
     # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it
@@ -733,7 +757,12 @@ def main(argv=None) -> int:
             crop_nocs = dense_nocs(model, rgb, depth, mask, K, category, seed=a.seed)
     np.set_printoptions(precision=4, suppress=True)
     how = f", refined {p.refine} steps ({'moved' if p.refined else 'unchanged: no better fit'})" if p.refine else ""
-    print(f"{category}: pose from {p.pose_from}{how}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
+    if p.filter is not None:
+        from .sensor import describe
+
+        print(f"{category}: pose from {p.pose_from}{how}; {describe(p.filter)}")
+    else:
+        print(f"{category}: pose from {p.pose_from}{how}, {p.n_valid} valid depth pixels ({p.n_dropped} dropped)")
     print(f"  R =\n{p.R}\n  t (m) = {p.t}\n  size (m) = {p.size}")
     out = Path(a.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -748,6 +777,8 @@ def main(argv=None) -> int:
     }
     if p.crop is not None:
         rec["crop"] = {"x0": p.crop["x0"], "y0": p.crop["y0"], "side": p.crop["side"], "K": p.crop["K"].tolist()}
+    if p.filter is not None:
+        rec["points"] = p.filter  # frame pixels of the mask kept, and why the others were dropped (sensor.py)
     for path in [out / "prediction.json"] + ([Path(a.json)] if a.json else []):
         with atomic_write(path, "w") as f:
             json.dump(rec, f, indent=1)

@@ -205,4 +205,73 @@ def refine_pose(out, batch, R0, t0, size0, rc: RefineConfig | None = None, featu
     return res
 
 
-__all__ = ["RefineConfig", "refine_pose", "so3_exp"]
+# --------------------------------------------------------------------------------------------------
+# The recommended refinement: chosen on val (`tune-refine`), recorded in the checkpoint, used by `--refine auto`
+# --------------------------------------------------------------------------------------------------
+
+NO_FIELD = "--refine needs a model with a field (Gaussians to render); {what} has none"
+RECORD_KEY = "refine"
+"""The checkpoint key of the recommended refinement: {"config": RefineConfig fields (steps 0: refinement did
+not help on val), "chosen_on", "rule", "candidates": {name: val metrics}}. `load_checkpoint` puts it on the
+model as `model.recommended_refine`."""
+
+
+def refine_arg(text) -> int | str:
+    """--refine's value: "auto" (the checkpoint's recommendation) or an integer N >= 0; a clear error otherwise."""
+    t = str(text).strip().lower()
+    if t == "auto":
+        return "auto"
+    try:
+        n = int(t)
+    except ValueError:
+        n = -1
+    if n < 0:
+        raise BadInput(
+            f"--refine takes 'auto' (the checkpoint's recommended refinement) or an integer N >= 0, got {text!r}"
+        )
+    return n
+
+
+def resolve_refine(value, model, what: str = "this model") -> RefineConfig | int:
+    """What to refine with: 0 (none), RefineConfig(steps=N) for an integer N, or for "auto" the RefineConfig the
+    checkpoint records (`tune-refine`). A model without a field refuses any N > 0 and "auto" with one message;
+    "auto" on a checkpoint that records nothing names the command that records it."""
+    if isinstance(value, RefineConfig):
+        value = value if value.steps else 0
+    if value == "auto":
+        if not model.cfg.use_field:
+            raise BadInput(NO_FIELD.format(what=what))
+        rec = getattr(model, "recommended_refine", None)
+        if not rec:
+            raise BadInput(f"{what} records no recommended refinement: choose one on val with `python -m legau_min "
+                           "tune-refine --checkpoint FILE --data DIR --write`, or give --refine N")  # fmt: skip
+        rc = RefineConfig(**rec["config"])
+        return rc if rc.steps else 0
+    if value and not model.cfg.use_field:
+        raise BadInput(NO_FIELD.format(what=what))
+    if isinstance(value, RefineConfig):
+        return value
+    return RefineConfig(steps=int(value)) if value else 0
+
+
+KINDS = {  # what tune-refine tries: RefineConfig overrides (the steps are --steps)
+    "silhouette": {},
+    "silhouette, rotation only": {"lr_trans": 0.0, "lr_scale": 0.0},
+    "silhouette + depth, rotation only": {"w_depth": 0.3, "lr_trans": 0.0, "lr_scale": 0.0},
+    "silhouette + depth, rotation and translation": {"w_depth": 0.3, "relative_depth": False, "lr_scale": 0.0},
+    "silhouette + depth, rotation, translation and size": {"w_depth": 0.3, "relative_depth": False},
+}
+
+
+def choose(results: dict) -> str:
+    """The rule `tune-refine` applies: among the candidates whose IoU75 is not below the unrefined pose's
+    ("none"), the one with the highest 5deg2cm, ties to fewer steps; "none" unless one beats it on 5deg2cm.
+    results: {name: {"5deg2cm", "IoU75", "steps"}}."""
+    base = results["none"]
+    ok = [
+        n for n, r in results.items() if n != "none" and r["IoU75"] >= base["IoU75"] and r["5deg2cm"] > base["5deg2cm"]
+    ]
+    return max(ok, key=lambda n: (results[n]["5deg2cm"], -results[n]["steps"])) if ok else "none"
+
+
+__all__ = ["RefineConfig", "choose", "refine_arg", "refine_pose", "resolve_refine", "so3_exp"]

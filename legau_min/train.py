@@ -133,7 +133,10 @@ class TrainConfig:
         kw.setdefault("image_encoder", self.encoder)
         if feature_dim is not None:
             kw.setdefault("feature_dim", feature_dim)
-        return PRESETS[self.config](**kw)
+        try:
+            return PRESETS[self.config](**kw)
+        except (TypeError, ValueError) as e:  # an unknown field, or a combination Config refuses
+            raise BadInput(f"--model {json.dumps(self.model)}: {e}") from e
 
 
 def warmup_steps(tc: TrainConfig) -> int:
@@ -324,6 +327,16 @@ def render_gaussians(out, rows, viewmats, Ks, width: int, height: int, channels:
     return res
 
 
+def _redecode(model, out, S: int, factor: float) -> dict:
+    """The Gaussians of the first S samples decoded again from the same refined planes, their gradient into the
+    trunk scaled by `factor` (the same values; the decoder gets its full gradient)."""
+    base = out.extras["base_colour"]
+    planes = scale_grad(out.plane_tokens[:S], factor)
+    pts = out.extras.get("field_points")
+    pts = None if pts is None else (pts[0][:S], scale_grad(pts[1][:S], factor))
+    return distributed.unwrap(model).gaussians(planes, None if base is None else base[:S], pts)
+
+
 def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings: dict | None = None,
                stats: dict | None = None, n_field: int | None = None) -> dict:  # fmt: skip
     """All loss terms of one batch: forward, the NOCS and pose losses on every sample, the field's 3D terms on the
@@ -349,6 +362,9 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         # translation and size in canonical units (see the module docstring): scale = each object's diagonal
         **pose_losses(out.rot6d, out.translation, out.size, b.R, b.t, b.size, b.sym, scale=b.scale),
     }
+    if "nocs_first" in out.extras:  # Config.nocs_from_field: both passes supervised, the mean keeps the weight
+        first = nocs_loss(out.extras["nocs_first"], b.nocs, b.sym, beta=tc.weights.nocs_beta)
+        terms["nocs"] = 0.5 * (terms["nocs"] + first)
     if stats is not None:
         stats["opaque_min"] = -1 if out.opacities is None else int((out.opacities.detach() >= 0.5).sum(1).min())
     if shape_on and out.means is not None:
@@ -356,25 +372,27 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         terms.update(shape_losses(out.means, out.opacities, b.surface[:n_field], grid))
     S = len(views)
     if S and out.means is not None:
+        decoded = out  # its Gaussians reach the trunk at `scale`
         if split:  # the splatted samples again, behind the rendering factor
-            base = out.extras["base_colour"]
-            planes = scale_grad(out.plane_tokens[:S], w.render_to_trunk)
-            pts = out.extras.get("field_points")
-            pts = None if pts is None else (pts[0][:S], scale_grad(pts[1][:S], w.render_to_trunk))
-            out = replace(out, **distributed.unwrap(model).gaussians(planes, None if base is None else base[:S], pts))
+            out = replace(out, **_redecode(model, out, S, w.render_to_trunk))
         rows = torch.arange(S, device=b.sup_rgb.device)
         v = torch.as_tensor(views, device=rows.device)
-        h, w = b.sup_rgb.shape[-2:]
-        r = render_gaussians(out, rows, b.sup_viewmat[rows[:, None], v], b.sup_K[rows[:, None], v], w, h,
-                             detach_feature_geometry=not tc.weights.feature_grad_to_geometry,
+        h, w_ = b.sup_rgb.shape[-2:]
+        vm, Ks = b.sup_viewmat[rows[:, None], v], b.sup_K[rows[:, None], v]
+        r = render_gaussians(out, rows, vm, Ks, w_, h, detach_feature_geometry=not w.feature_grad_to_geometry,
                              backend=tc.splat_backend)  # fmt: skip
+        g = w.render_to_trunk if w.geometry_to_trunk is None else w.geometry_to_trunk
+        rg = r  # the render whose depth and silhouette are scored
+        if g != w.render_to_trunk:  # depth and silhouette from a render of their own, behind their own factor
+            geo = decoded if g == scale else replace(out, **_redecode(model, out, S, g))
+            rg = render_gaussians(replace(geo, features=None), rows, vm, Ks, w_, h, backend=tc.splat_backend)
         mask = b.sup_mask[rows[:, None], v]
         terms.update(rgb_losses(r["rgb"], b.sup_rgb[rows[:, None], v]))
-        terms["depth"] = depth_loss(r["depth"], b.sup_depth[rows[:, None], v], mask)
+        terms["depth"] = depth_loss(rg["depth"], b.sup_depth[rows[:, None], v], mask)
         if "feat" in r:
             terms["feature"] = feature_loss(r["feat"], targets[:S][rows[:, None], v], mask)
-        if tc.weights.mask:
-            terms["mask"] = silhouette_loss(r["alpha"], mask)
+        if w.mask:
+            terms["mask"] = silhouette_loss(rg["alpha"], mask)
     if timings is not None:
         timings["forward"] = timings.get("forward", 0.0) + t1 - t0
         timings["render"] = timings.get("render", 0.0) + time.perf_counter() - t1
@@ -808,16 +826,21 @@ def _tc_from_args(a, **kw) -> TrainConfig:
                           ("render_views", 1), ("field_samples", 0)):  # fmt: skip
         check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
     overrides = _json_arg(a.model, "--model", "Config")
+    known_cfg = {f.name for f in fields(Config)}
+    if set(overrides) - known_cfg:
+        raise BadInput(f"--model: unknown Config fields {sorted(set(overrides) - known_cfg)}; known: {sorted(known_cfg)}")
     w = _json_arg(a.weights, "--weights", "LossWeights")
     known = {f.name for f in fields(LossWeights)}
     if set(w) - known:
         raise BadInput(f"--weights: unknown LossWeights fields {sorted(set(w) - known)}; known: {sorted(known)}")
     weights = LossWeights.paper(**w) if a.paper_weights else LossWeights(**w)
-    return TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
+    tc = TrainConfig(config=a.config, data=a.data, encoder=a.encoder, steps=a.steps, batch_size=a.batch_size,
                        lr=a.lr, warmup=a.warmup, seed=a.seed, threads=a.threads, render_objects=a.render_objects,
                        render_views=a.render_views, field_samples=a.field_samples, model=overrides, weights=weights,
                        clip_per_branch=not a.paper_weights, device=a.device, splat_backend=a.splat_backend,
                        **kw)  # fmt: skip
+    tc.model_config()  # a Config it refuses fails now, before a run folder is made
+    return tc
 
 
 def main(argv=None) -> int:

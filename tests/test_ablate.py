@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from legau_min import data
-from legau_min.ablate import arm_spec, instance_rates, main, paired_bootstrap
+from legau_min.ablate import arm_spec, instance_rates, is_real, main, paired_bootstrap, seed_bootstrap
 from legau_min.errors import BadInput, MissingFile
 
 
@@ -42,6 +42,44 @@ def test_the_paired_bootstrap_is_stratified_by_category_and_centred_on_the_obser
     se = 0.5 * np.sqrt(d[:30].var() / 30 + d[30:].var() / 30)
     assert (hi - lo) / 2 == pytest.approx(1.96 * se, rel=0.1)
     assert paired_bootstrap(arm, base) == [lo, mid, hi]  # a fixed seed: the same interval every time
+
+
+def test_the_seed_bootstrap_adds_the_spread_between_training_runs():
+    """Its mid equals the pooled difference (every seed scores the same samples); with seeds that disagree it is
+    wider than the paired interval that pools them, by about the spread of the seeds' means (brute force over the
+    8 seed draws of 3 seeds); a difference the seeds agree on keeps a narrow interval."""
+    rng = np.random.default_rng(0)
+    n_inst, per = 40, 6  # instances, samples per instance
+    inst = np.repeat(np.arange(n_inst), per)
+    cat = np.where(inst < 20, "can", "mug")
+    base = [_samples(rng.uniform(0, 12, len(inst)), np.ones(len(inst)), inst, cat) for _ in range(3)]
+    offsets = [0.0, 2.0, 4.0]  # seed k of the arm is k*2 degrees worse: the runs disagree
+    arm = [_samples(b["rot_deg"] + o, b["trans_cm"], inst, cat) for b, o in zip(base, offsets)]
+    pooled = paired_bootstrap(instance_rates(arm, "10deg5cm"), instance_rates(base, "10deg5cm"))
+    lo, mid, hi = seed_bootstrap(arm, base, "10deg5cm")
+    assert mid == pytest.approx(pooled[1], abs=1e-12)
+    # the seed means' differences, by brute force: each seed's category-mean success, arm minus base
+    def rate(s):
+        ok = (s["rot_deg"] < 10) & (s["trans_cm"] < 5)
+        return np.mean([ok[cat == c].mean() for c in ("can", "mug")])
+    per_seed = np.array([rate(a) - rate(b) for a, b in zip(arm, base)])
+    assert per_seed.max() - per_seed.min() > 0.2  # the premise: the seeds differ a lot
+    assert hi - lo > 1.5 * (pooled[2] - pooled[0])
+    assert lo <= per_seed.min() + 0.05 and hi >= per_seed.max() - 0.05  # it covers what the seeds alone span
+    # runs that agree exactly (every seed the same samples): resampling seeds adds nothing
+    one = [base[0]] * 3
+    same = [_samples(base[0]["rot_deg"] + 2.0, base[0]["trans_cm"], inst, cat)] * 3
+    lo2, mid2, hi2 = seed_bootstrap(same, one, "10deg5cm")
+    p2 = paired_bootstrap(instance_rates(same, "10deg5cm"), instance_rates(one, "10deg5cm"))
+    assert mid2 == pytest.approx(p2[1]) and hi2 - lo2 == pytest.approx(p2[2] - p2[0], rel=0.15)
+
+
+def test_a_degenerate_interval_is_never_real():
+    assert is_real([0.01, 0.02, 0.03], [0.005, 0.02, 0.04])
+    assert not is_real([0.01, 0.02, 0.03], [-0.01, 0.02, 0.04])  # the seed interval covers 0
+    assert not is_real([-0.167, -0.167, -0.167])  # one instance per category: no spread
+    assert not is_real([0.01, 0.02, 0.03], [-0.04, -0.02, -0.01])  # opposite sides
+    assert is_real([-0.03, -0.02, -0.01], None)
 
 
 def test_arm_names():

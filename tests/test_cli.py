@@ -77,6 +77,16 @@ def test_bad_options_get_one_line_and_status_2(capsys, tmp_path, tiny_ckpt):
     assert_user_error(capsys, "--steps must be an integer >= 1, got 0", "train", "--steps", "0", "--out", out)
     assert_user_error(capsys, "--resume and --overwrite contradict", "train", "--resume", "--overwrite", "--out", out)
     assert_user_error(capsys, "unknown command 'trian'", "trian")
+    # a typo in a coupling, in --model or --weights, lists the valid names
+    line = assert_user_error(capsys, "--model: unknown Config fields ['nocs_from_feild']", "train", "--model",
+                             '{"nocs_from_feild": true}', "--out", out)  # fmt: skip
+    assert "'nocs_from_field'" in line and "'pose_reads_field'" in line
+    line = assert_user_error(capsys, "--weights: unknown LossWeights fields ['geometry_to_trunc']", "train",
+                             "--weights", '{"geometry_to_trunc": 0.1}', "--out", out)  # fmt: skip
+    assert "'geometry_to_trunk'" in line
+    assert_user_error(capsys, "they need use_field=True", "train", "--model",
+                      '{"use_field": false, "pose_reads_field": true}', "--steps", "1", "--out", out)  # fmt: skip
+    assert not Path(out).exists()
     # an unreadable --input and a missing --meshes folder are named
     assert_user_error(capsys, "--input: no file", "predict", "--input", str(tmp_path / "x.npz"), "--category", "can")
 

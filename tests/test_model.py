@@ -395,7 +395,8 @@ def test_scale_grad_keeps_the_value_and_scales_the_gradient():
 @pytest.mark.parametrize(
     "kw",
     [dict(), dict(use_field=False), dict(semantic_features=False), dict(use_text=False), dict(text_mode="cross"),
-     dict(text_mode="cross1"), dict(use_field=False, use_text=False, semantic_features=False)],
+     dict(text_mode="cross1"), dict(use_field=False, use_text=False, semantic_features=False),
+     dict(nocs_from_field=True), dict(pose_reads_field=True)],
 )  # fmt: skip
 def test_ablations_build_and_backpropagate(kw):
     m = build(make_cfg(**kw)).train()
@@ -415,6 +416,62 @@ def test_ablations_build_and_backpropagate(kw):
     assert all(torch.isfinite(p.grad).all() for _, p in trainable)
     assert all(p.grad is None for p in m.image_encoder.parameters())
     assert not m.image_encoder.training  # train() leaves the frozen encoder in eval mode
+
+
+def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they_say():
+    """nocs_from_field and pose_reads_field: untrained (zero last layers) they give exactly the outputs of the
+    model without them (the same weights); once their last layers move, the NOCS correction reads the decoded
+    planes at the first estimate (checked against a bilinear read by hand), the pose head at the 4^3 centres of
+    the cube (checked against `sample_triplane` there), and the NOCS and pose losses reach the decoder's plane
+    stage, which without a coupling only the field's own losses reach."""
+    b = make_batch(2)
+    base = build(make_cfg())
+    ref = base(b)
+    for kw in (dict(nocs_from_field=True), dict(pose_reads_field=True)):
+        m = build(make_cfg(**kw), seed=1)
+        missing, unexpected = m.load_state_dict(base.state_dict(), strict=False)
+        assert not unexpected and missing and all(k.startswith(("nocs_head.second", "pose_head.")) for k in missing)
+        out = m(b)
+        for k in ("nocs", "rot6d", "translation", "size", "means", "opacities"):
+            assert torch.equal(getattr(out, k), getattr(ref, k)), (kw, k)
+    # the NOCS correction, by hand: bilinear reads of the three decoded planes at the first estimate
+    m = build(make_cfg(nocs_from_field=True), seed=2)
+    torch.nn.init.normal_(m.nocs_head.second[-1].weight, std=0.1)
+    out = m(b)
+    first = out.extras["nocs_first"]
+    t = m.tokens(b)
+    x = t.sequence
+    for blk in m.blocks:
+        x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
+    x = m.norm(x)
+    M, R = m.cfg.n_local, m.cfg.plane_res
+    planes = m.gaussians.planes(x[:, : 3 * M].view(2, 3, R, R, -1))  # (B, 3, R', R', C_F)
+    point_tokens = t.interp @ x[:, -M:]
+    for n in (0, 17, 511):
+        q = (first[1, n] - 0.5).tolist()
+        f = sum(bilinear_by_hand(planes[1, p].permute(2, 0, 1), q[a], q[c]) for p, (a, c) in
+                enumerate(((0, 1), (0, 2), (1, 2))))  # fmt: skip
+        feat = torch.cat([point_tokens[1, n], t.point_feats[1, n], f])
+        want = first[1, n] + m.nocs_head.second(feat[None])[0]
+        assert torch.allclose(out.nocs[1, n], want, atol=1e-5)
+    # the pose head's read positions: the grid read equals grid_sample at the 64 centres
+    m = build(make_cfg(pose_reads_field=True), seed=3)
+    ph = m.pose_head
+    field = torch.randn(2, 3, 8, 8, m.cfg.plane_channels)
+    W = ph.read_weights
+    got = sample_triplane_grid(field, (W, W, W)).flatten(1, 3)
+    want = sample_triplane(field.permute(0, 1, 4, 2, 3), ph.read_centres.expand(2, -1, -1))
+    assert ph.read_centres.shape == (64, 3) and torch.allclose(got, want, atol=1e-5)
+    # the heads' losses reach the decoder's plane stage only through a coupling
+    for kw, reached in ((dict(), False), (dict(nocs_from_field=True), True), (dict(pose_reads_field=True), True)):
+        m = build(make_cfg(**kw), seed=4).train()
+        for mod in (getattr(m.nocs_head, "second", None), getattr(m.pose_head, "field_mix", None)):
+            if mod is not None:
+                torch.nn.init.normal_(mod[-1].weight if isinstance(mod, torch.nn.Sequential) else mod.weight, std=0.1)
+        out = m(b, field_rows=0)
+        (out.nocs.square().mean() + out.rot6d.square().mean() + out.size.sum()).backward()
+        g = m.gaussians.to_planes[1].weight.grad
+        assert (g is not None and float(g.abs().sum()) > 0) == reached, kw
 
 
 def test_precomputed_image_features_give_the_same_output(tiny):

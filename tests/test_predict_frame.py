@@ -153,14 +153,11 @@ def test_cli_on_frame_files(capsys, tmp_path, model, frame):
     argv = base + ["--mask", str(tmp_path / "mask.png"), "--depth-scale", "0.001", "--json", str(tmp_path / "p.json")]
     assert main(argv + ["--out", str(out)]) == 0
     rec = json.loads((tmp_path / "p.json").read_text())
-    assert set(rec) == {"R", "t", "size", "category", "pose_from", "refine", "refined", "crop"} and set(
-        rec["crop"]
-    ) == {
-        "x0",
-        "y0",
-        "side",
-        "K",
-    }
+    assert set(rec) == {"R", "t", "size", "category", "pose_from", "refine", "refined", "crop", "points"}
+    assert set(rec["crop"]) == {"x0", "y0", "side", "K"}
+    # what the sensor filter did, in frame pixels: a clean rendered mask keeps every pixel
+    n = int(frame["mask"].sum())
+    assert rec["points"]["mask_pixels"] == n and rec["points"]["kept"] + sum(rec["points"]["dropped"].values()) == n
     assert json.loads((out / "prediction.json").read_text()) == rec and (out / "predict.png").stat().st_size > 1000
     ref = predict_frame(model, frame["rgb"], frame["depth"], frame["mask"], K_CV, "mug")
     assert np.allclose(rec["R"], ref.R, atol=1e-5) and np.allclose(rec["t"], ref.t, atol=1e-6)

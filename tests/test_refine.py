@@ -154,14 +154,39 @@ def test_refinement_needs_a_field():
 
 
 @pytest.mark.parametrize("command", ["eval", "predict"])
-def test_the_commands_refuse_refine_without_a_field(command, capsys, tmp_path):
+@pytest.mark.parametrize("value", ["5", "auto"])
+def test_the_commands_refuse_refine_without_a_field(command, value, capsys, tmp_path):
+    """A checkpoint without a field refuses `--refine auto` with the same line as any N."""
     from legau_min.__main__ import main
 
     nofield = "data_samples/legau_small_nofield.pt"
-    assert (
-        main(
-            [command, "--checkpoint", nofield, "--refine", "5", "--out", str(tmp_path)][: 5 if command == "eval" else 7]
-        )
-        == 2
-    )
+    argv = [command, "--checkpoint", nofield, "--refine", value, "--out", str(tmp_path)]
+    assert main(argv[: 5 if command == "eval" else 7]) == 2
     assert "--refine needs a model with a field" in capsys.readouterr().err
+
+
+def test_refine_auto_reads_the_checkpoints_record_and_bad_values_are_named(tmp_path):
+    from types import SimpleNamespace
+
+    from legau_min.refine import choose, refine_arg, resolve_refine
+
+    assert refine_arg("auto") == "auto" and refine_arg(" AUTO ") == "auto" and refine_arg("7") == 7
+    for bad in ("-1", "ten", "1.5"):
+        with pytest.raises(BadInput, match="'auto'.*or an integer N >= 0"):
+            refine_arg(bad)
+    field = SimpleNamespace(cfg=SimpleNamespace(use_field=True), recommended_refine=None)
+    with pytest.raises(BadInput, match="records no recommended refinement.*tune-refine"):
+        resolve_refine("auto", field)
+    field.recommended_refine = {"config": {"steps": 12, "w_depth": 0.3, "lr_trans": 0.0}}
+    rc = resolve_refine("auto", field)
+    assert (rc.steps, rc.w_depth, rc.lr_trans, rc.lr_rot) == (12, 0.3, 0.0, RefineConfig().lr_rot)
+    field.recommended_refine = {"config": {"steps": 0}}  # val said: do not refine
+    assert resolve_refine("auto", field) == 0 and resolve_refine(0, field) == 0
+    assert resolve_refine(4, field).steps == 4
+    # the rule: never below the unrefined IoU75, the best 5deg2cm, ties to fewer steps, else none
+    r = {"none": {"5deg2cm": 0.70, "IoU75": 0.78, "steps": 0},
+         "a": {"5deg2cm": 0.80, "IoU75": 0.70, "steps": 10},  # better pose, but IoU75 falls: excluded
+         "b": {"5deg2cm": 0.74, "IoU75": 0.78, "steps": 20},
+         "c": {"5deg2cm": 0.74, "IoU75": 0.79, "steps": 10}}  # fmt: skip
+    assert choose(r) == "c"
+    assert choose({"none": r["none"], "a": r["a"]}) == "none"

@@ -87,6 +87,39 @@ def test_the_field_terms_reach_the_trunk_by_their_own_factors(tmp_path, enc, dat
     assert sum(float(x.abs().sum()) for x in g_s[:n]) > 0  # the 3D terms do reach the trunk
 
 
+def test_geometry_terms_reach_the_trunk_by_their_own_factor(tmp_path, enc, data):
+    """With render_to_trunk = a, shape_to_trunk = b and geometry_to_trunk = c, the trunk's gradient of every field
+    term is a (colour, SSIM, feature) + b (3D) + c (depth, silhouette) times each group's full gradient (each
+    measured alone at factor 1); the decoder gets the full gradient of each term, once."""
+    from legau_min.losses import FIELD_TERMS, SHAPE_TERMS, total_loss
+
+    torch.manual_seed(0)
+    tc = tiny_tc(tmp_path, batch_size=4, render_objects=2, field_samples=3)
+    model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)
+    idx, views = step_choices(0, tc, len(data), 8)
+    b, feats, targets = data.batch(idx)
+    params = [p for n, p in model.named_parameters() if n.startswith("blocks.")] + list(model.gaussians.parameters())
+
+    def grads(weights, names):
+        terms = loss_terms(model, b, feats, targets, views, replace(tc, weights=weights))
+        total, _ = total_loss({k: v for k, v in terms.items() if k in names}, weights)
+        g = torch.autograd.grad(total, params, allow_unused=True)
+        return [torch.zeros_like(p) if x is None else x for p, x in zip(params, g)]
+
+    geometry, colour = ("depth", "mask"), ("rgb_l1", "rgb_ssim", "feature")
+    one = LossWeights(render_to_trunk=1.0, shape_to_trunk=1.0)
+    g_c, g_s, g_g = grads(one, colour), grads(one, SHAPE_TERMS), grads(one, geometry)
+    for c_geo in (0.05, 0.3):  # 0.05 equals shape_to_trunk: the 3D terms' decode is reused
+        w = LossWeights(render_to_trunk=0.01, shape_to_trunk=0.05, geometry_to_trunk=c_geo)
+        got = grads(w, FIELD_TERMS)
+        n = sum(1 for _ in model.blocks.parameters())
+        for k, (c, sh, ge, x) in enumerate(zip(g_c, g_s, g_g, got)):
+            want = 0.01 * c + 0.05 * sh + c_geo * ge if k < n else c + sh + ge
+            assert torch.allclose(x, want, atol=1e-6, rtol=1e-4), (c_geo, k)
+    assert sum(float(x.abs().sum()) for x in g_g[:n]) > 0  # depth and silhouette do reach the trunk
+
+
 def test_lr_schedule_closed_form():
     tc = TrainConfig(lr=1e-3, warmup=10, steps=110, min_lr_ratio=0.1)
     assert lr_at(0, tc) == pytest.approx(1e-4)
