@@ -828,7 +828,9 @@ def _tc_from_args(a, **kw) -> TrainConfig:
     overrides = _json_arg(a.model, "--model", "Config")
     known_cfg = {f.name for f in fields(Config)}
     if set(overrides) - known_cfg:
-        raise BadInput(f"--model: unknown Config fields {sorted(set(overrides) - known_cfg)}; known: {sorted(known_cfg)}")
+        raise BadInput(
+            f"--model: unknown Config fields {sorted(set(overrides) - known_cfg)}; known: {sorted(known_cfg)}"
+        )
     w = _json_arg(a.weights, "--weights", "LossWeights")
     known = {f.name for f in fields(LossWeights)}
     if set(w) - known:

@@ -58,10 +58,12 @@ def test_the_seed_bootstrap_adds_the_spread_between_training_runs():
     pooled = paired_bootstrap(instance_rates(arm, "10deg5cm"), instance_rates(base, "10deg5cm"))
     lo, mid, hi = seed_bootstrap(arm, base, "10deg5cm")
     assert mid == pytest.approx(pooled[1], abs=1e-12)
+
     # the seed means' differences, by brute force: each seed's category-mean success, arm minus base
     def rate(s):
         ok = (s["rot_deg"] < 10) & (s["trans_cm"] < 5)
         return np.mean([ok[cat == c].mean() for c in ("can", "mug")])
+
     per_seed = np.array([rate(a) - rate(b) for a, b in zip(arm, base)])
     assert per_seed.max() - per_seed.min() > 0.2  # the premise: the seeds differ a lot
     assert hi - lo > 1.5 * (pooled[2] - pooled[0])
