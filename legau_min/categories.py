@@ -58,16 +58,17 @@ HELD_OUT_SEED_OFFSET = 1_000_000
 
 
 def get_category(name: str) -> Category:
-    """The registry entry for `name`, or a ValueError that lists the known categories."""
-    if name not in CATEGORIES:
+    """The registry entry for `name` (case and surrounding spaces ignored: "Mug ", "MUG" and "mug" are one
+    category), or a ValueError that lists the known categories."""
+    key = name.strip().lower() if isinstance(name, str) else name
+    if key not in CATEGORIES:
         raise ValueError(f"unknown category {name!r}; known categories: {', '.join(CATEGORY_NAMES)}")
-    return CATEGORIES[name]
+    return CATEGORIES[key]
 
 
 def category_id(name: str) -> int:
-    """Index of `name` in the registry (ValueError listing the known names if unknown)."""
-    get_category(name)
-    return CATEGORY_NAMES.index(name)
+    """Index of `name` in the registry (matched as `get_category` does; ValueError listing the known names)."""
+    return CATEGORY_NAMES.index(get_category(name).name)
 
 
 def sample_symmetry(name: str, handle_visible: bool = True) -> str:

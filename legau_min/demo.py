@@ -38,7 +38,9 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default="legau_demo", help="output folder for the figure (default: ./legau_demo)")
     a = ap.parse_args(argv)
     from .data import SAMPLES_DIR, LegauDataset
+    from .files import check_writable_dir
 
+    check_writable_dir(a.out, "--out (the demo's figure folder; run it where you can write, or give --out)")
     try:  # a wrong --data or --split: say which splits there are, without a traceback
         LegauDataset(a.data or SAMPLES_DIR, a.split)
     except FileNotFoundError as e:

@@ -16,6 +16,21 @@ import argparse
 import sys
 
 
+def warn(message: str) -> None:
+    """warnings.warn, attributed to the first caller outside legau_min and torch (a decorator such as
+    torch.no_grad adds frames, so a fixed stacklevel would name torch/utils/_contextlib.py)."""
+    import os
+    import sys
+    import warnings
+
+    here = os.path.dirname(os.path.abspath(__file__))
+    frame, level = sys._getframe(1), 2
+    while frame is not None and (os.path.abspath(frame.f_code.co_filename).startswith(here) or
+                                 f"{os.sep}torch{os.sep}" in frame.f_code.co_filename):  # fmt: skip
+        frame, level = frame.f_back, level + 1
+    warnings.warn(message, UserWarning, stacklevel=level)
+
+
 class UserError(Exception):
     """An error the user can fix; the message names the option or file and the fix."""
 

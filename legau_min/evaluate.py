@@ -623,6 +623,10 @@ def main(argv=None) -> int:
                     help="--nocs-dir without pose files: fx,fy,cx,cy, OpenCV convention (default NOCS CAMERA's "
                          "577.5,577.5,319.5,239.5; REAL275: 591.0125,590.16775,322.525,244.11084)")  # fmt: skip
     a = ap.parse_args(argv)
+    if a.json:
+        from .files import check_writable_file
+
+        check_writable_file(a.json, "--json")
     check_int(a.max_samples, "--max-samples", 1)
     check_int(a.batch_size, "--batch-size", 1)
     check_int(a.threads, "--threads", 1)

@@ -87,9 +87,10 @@ def read_tagged(path, fmt: str, version: int, what: str, fix: str) -> dict:
     try:
         blob = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as e:  # a truncated zip, a file of another kind, ...
-        raise BadFile(
-            f"cannot read {what} {path}: truncated or not a torch file ({type(e).__name__}: {str(e)[:200]}); {fix}"
-        ) from e
+        # not PyTorch's own text: it advises weights_only=False, which runs the file's code (never for a file
+        # you did not make yourself)
+        raise BadFile(f"cannot read {what} {path}: truncated, damaged or not a torch file ({type(e).__name__}; "
+                      f"legau_min reads its files as weights only); {fix}") from e  # fmt: skip
     if not isinstance(blob, dict) or blob.get("format") != fmt:
         raise BadFile(f"{path} is not a legau_min {what} (no '{fmt}' tag); {fix}")
     if blob.get("version") != version:

@@ -340,6 +340,9 @@ def export_main(argv=None) -> int:
     ap.add_argument("--height", type=int, default=480, help="frame height (default %(default)s)")
     ap.add_argument("--seed", type=int, default=0, help="seed of poses, sizes and backgrounds (default %(default)s)")
     a = ap.parse_args(argv)
+    from .files import check_writable_dir
+
+    check_writable_dir(a.out, "--out")
     paths = None
     if a.meshes:
         from .shapes import mesh_files

@@ -31,7 +31,7 @@ import numpy as np
 import torch
 
 from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
-from .errors import ArgumentParser, BadInput, MissingFile
+from .errors import ArgumentParser, BadInput, MissingFile, warn
 from .files import atomic_write
 from .refine import refine_arg
 
@@ -78,6 +78,44 @@ def check_depth_units(depth: np.ndarray, mask: np.ndarray, scale_hint: str = "--
     if len(d) and float(np.median(d)) > MAX_DEPTH_M:
         raise BadInput(f"the depth inside the mask has a median of {float(np.median(d)):.1f} m: it is not in metres "
                        f"(a sensor's millimetres?); scale it, e.g. {scale_hint} for millimetres")  # fmt: skip
+
+
+MIN_DEPTH_M = 0.1  # a median depth nearer than this is not what a depth camera sees (wrong units, most likely)
+SCALE_RANGE = (0.25, 2.5)  # the points' extent must lie within these multiples of the category's diagonal range
+LIKELY_SCALES = (1.0, 0.001, 0.0002, 0.0001)  # metres per unit: metres, millimetres, TUM's 1/5000, 1/10000
+
+
+def check_plausible_scale(depth, pixels, K, category: str, depth_scale: float = 1.0) -> None:
+    """BadInput when the depth's scale makes the object implausible: its median depth nearer than MIN_DEPTH_M,
+    or the extent of its points (the 2nd-98th percentile box diagonal) outside SCALE_RANGE times the category's
+    diagonal range (a partial view is smaller than the object, so the lower bound is loose). The line names the
+    --depth-scale that would make it plausible, if one of LIKELY_SCALES does.
+
+    depth (H, W) metres (after depth_scale); pixels (H, W) bool, the points' pixels; K (3, 3) this project's.
+    """
+    from .categories import get_category
+
+    try:
+        lo, hi = get_category(category).diag_range
+    except ValueError as e:
+        raise BadInput(str(e)) from e
+    pix = np.flatnonzero(pixels & np.isfinite(depth) & (depth > 0))
+    if len(pix) < MIN_POINTS:
+        return  # too few points: the point count's own check answers
+    pts, _ = backproject_pixels(depth, K, pix)
+    z = float(np.median(pts[:, 2]))
+    extent = float(np.linalg.norm(np.subtract(*np.percentile(pts, [98, 2], axis=0))))
+
+    def plausible(f):
+        return z * f >= MIN_DEPTH_M and SCALE_RANGE[0] * lo <= extent * f <= SCALE_RANGE[1] * hi
+
+    if plausible(1.0):
+        return
+    fits = [s for s in LIKELY_SCALES if plausible(s / depth_scale)]
+    hint = f"; --depth-scale {fits[0]:g} would fit" if fits else "; check the depth's units and --depth-scale"
+    raise BadInput(f"with --depth-scale {depth_scale:g} the {category} lies {100 * z:.1f} cm from the camera and its "
+                   f"points span {100 * extent:.1f} cm, where a {category} is {100 * lo:.0f}-{100 * hi:.0f} cm across"
+                   f"{hint}")  # fmt: skip
 
 
 def check_inputs(rgb, depth, mask, K, category: str, check_principal_point: bool = True):
@@ -128,35 +166,36 @@ def check_inputs(rgb, depth, mask, K, category: str, check_principal_point: bool
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
     ratio = max(H, W) / max(rows[-1] + 1 - rows[0], cols[-1] + 1 - cols[0])
     if ratio > MAX_CROP_RATIO:
-        warnings.warn(f"the object's mask spans only 1/{ratio:.1f} of the crop; the model was trained on crops of "
-                      "about 1.5 times the mask (at most 2.9): a full frame? Use predict_frame (predict --rgb "
-                      "--depth --mask --intrinsics), which crops it", stacklevel=3)  # fmt: skip
+        warn(
+            f"the object's mask spans only 1/{ratio:.1f} of the crop; the model was trained on crops of about 1.5 "
+            "times the mask (at most 2.9): a full frame? Use predict_frame (predict --rgb --depth --mask "
+            "--intrinsics), which crops it"
+        )
     depth = depth.astype(np.float64)
     check_depth_units(depth, mask, "depth * 0.001 for millimetres (predict --depth-scale 0.001)")
     return rgb, depth, mask, K, cid
 
 
-def sample_points(depth, mask, K, n: int, seed=0, warn: bool = True):
+def sample_points(depth, mask, K, n: int, seed=0, report: bool = True):
     """Back-project n mask pixels with valid depth -> points (n, 3), uv (n, 2), n_valid, n_dropped.
 
-    Invalid depth (NaN, inf, <= 0) inside the mask is dropped with a warning (warn=False: the caller reports it);
+    Invalid depth (NaN, inf, <= 0) inside the mask is dropped with a warning (report=False: the caller reports it);
     fewer than MIN_POINTS valid pixels is an error. Pixels are drawn without replacement when enough are valid,
     else with replacement.
     """
-    valid, n_dropped = _valid_pixels(depth, mask, stacklevel=4, warn=warn)
+    valid, n_dropped = _valid_pixels(depth, mask, report=report)
     rng = np.random.default_rng(seed)
     pix = rng.choice(valid, n, replace=len(valid) < n)
     pts, uv = backproject_pixels(depth, K, pix)
     return pts, uv, len(valid), n_dropped
 
 
-def _valid_pixels(depth, mask, stacklevel: int = 3, warn: bool = True) -> tuple[np.ndarray, int]:
+def _valid_pixels(depth, mask, report: bool = True) -> tuple[np.ndarray, int]:
     """Flat indices of the mask pixels with a valid depth, and how many mask pixels were dropped (warned)."""
     valid = mask & np.isfinite(depth) & (depth > 0)
     n_dropped = int(mask.sum() - valid.sum())
-    if n_dropped and warn:
-        warnings.warn(f"dropped {n_dropped} of {int(mask.sum())} mask pixels with NaN, inf or non-positive depth",
-                      stacklevel=stacklevel)  # fmt: skip
+    if n_dropped and report:
+        warn(f"dropped {n_dropped} of {int(mask.sum())} mask pixels with NaN, inf or non-positive depth")
     pix = np.flatnonzero(valid)
     if len(pix) < MIN_POINTS:
         raise BadInput(f"only {len(pix)} mask pixels have a valid depth; at least {MIN_POINTS} are needed "
@@ -213,7 +252,7 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     refine = resolve_refine(refine, model)  # 0 or a RefineConfig
     rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
     pool = mask if point_mask is None else np.asarray(point_mask, bool) & mask
-    pts, uv, n_valid, n_dropped = sample_points(depth, pool, K, model.cfg.n_points, seed, warn=point_mask is None)
+    pts, uv, n_valid, n_dropped = sample_points(depth, pool, K, model.cfg.n_points, seed, report=point_mask is None)
     batch = _crop_batch(rgb, pts[None], uv[None], cid)
     out = outputs_to_cpu(model(batch_to(batch, module_device(model))))  # the model may sit on a GPU
     nocs = out.nocs[0].double().numpy()
@@ -373,6 +412,9 @@ def frame_inputs(rgb, depth, mask, K, depth_scale: float = 1.0, instance: int | 
     H, W = rgb.shape[:2]
     if depth.ndim == 3 and depth.shape[-1] in (3, 4):  # NOCS CAMERA: two 8-bit channels of a 16-bit depth
         depth = depth[..., 1].astype(np.float64) * 256 + depth[..., 0]
+    elif depth.dtype == np.uint8:
+        raise BadInput("the depth is an 8-bit image (a JPEG, or a visualisation): 256 levels hold no metric depth. "
+                       "Give the sensor's 16-bit PNG (millimetres: --depth-scale 0.001) or a float .npy in metres")  # fmt: skip
     if depth.shape != (H, W):
         raise BadInput(f"depth must be (H, W) = {(H, W)} like rgb (or CAMERA's (H, W, 3)), got shape {depth.shape}")
     if not depth_scale > 0:
@@ -406,6 +448,12 @@ def frame_inputs(rgb, depth, mask, K, depth_scale: float = 1.0, instance: int | 
         raise BadInput(f"K must be (3, 3) or fx, fy, cx, cy, got shape {K.shape}")
     if k_convention not in ("opencv", "legau"):
         raise BadInput(f"k_convention must be 'opencv' or 'legau', got {k_convention!r}")
+    if not np.isfinite(K).all() or K[0, 0] <= 0 or K[1, 1] <= 0:
+        raise BadInput(f"K must be finite with positive focal lengths, got fx, fy, cx, cy = {K[0, 0]}, {K[1, 1]}, "
+                       f"{K[0, 2]}, {K[1, 2]}")  # fmt: skip
+    if not (0 <= K[0, 2] <= W and 0 <= K[1, 2] <= H):
+        raise BadInput(f"the principal point ({K[0, 2]:g}, {K[1, 2]:g}) lies outside the {W} x {H} frame: "
+                       "intrinsics in the wrong order? --intrinsics is fx,fy,cx,cy (e.g. 577.5,577.5,319.5,239.5)")  # fmt: skip
     return rgb, depth, mask, opencv_to_ours(K) if k_convention == "opencv" else K
 
 
@@ -436,11 +484,14 @@ def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: flo
         keep, report = robust_point_mask(depth, mask, K, category)  # the pixels that may become points (sensor.py)
     else:
         keep, report = mask, None
+    check_plausible_scale(depth, keep & mask, K, category, depth_scale)
     c = crop_frame(rgb, depth, mask, K, crop_size, context, point_mask=keep)
     pp_sides = float(np.hypot(c["K"][0, 2] - crop_size / 2, c["K"][1, 2] - crop_size / 2)) / crop_size
     if pp_sides > MAX_PP_SIDES:  # not an error here (the K is ours), but outside what the model was trained on
-        warnings.warn(f"the object is {pp_sides:.1f} crop sides off the optical axis (training crops: at most "
-                      "2.7): small and far from the image centre, outside the training distribution", stacklevel=2)  # fmt: skip
+        warn(
+            f"the object is {pp_sides:.1f} crop sides off the optical axis (training crops: at most 2.7): small "
+            "and far from the image centre, outside the training distribution"
+        )
     pred = predict(model, c["rgb"], c["depth"], c["mask"], c["K"], category, pose_from=pose_from, seed=seed,
                    check_principal_point=False, refine=refine, point_mask=c["point_mask"])  # fmt: skip
     pred.crop = {k: c[k] for k in ("x0", "y0", "side", "K")}
@@ -522,6 +573,9 @@ def parse_intrinsics(text: str) -> np.ndarray:
         values = []
     if len(values) != 4:
         raise BadInput(f"--intrinsics must be fx,fy,cx,cy (pixels, OpenCV convention) or a K file, got {text!r}")
+    if not all(np.isfinite(values)) or values[0] <= 0 or values[1] <= 0:
+        raise BadInput(f"--intrinsics {text!r}: the focal lengths fx, fy must be finite and > 0 and cx, cy finite "
+                       "(fx,fy,cx,cy in pixels, e.g. 577.5,577.5,319.5,239.5)")  # fmt: skip
     return intrinsics(*values)
 
 
@@ -703,6 +757,11 @@ def main(argv=None) -> int:
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
     add_device_arg(ap)
     a = ap.parse_args(argv)
+    from .files import check_writable_dir, check_writable_file
+
+    check_writable_dir(a.out, "--out")  # before the work: a bad output path fails now, and leaves nothing
+    if a.json:
+        check_writable_file(a.json, "--json")
     torch.set_num_threads(1)
     device = resolve_device(a.device)
     # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it
@@ -713,8 +772,8 @@ def main(argv=None) -> int:
         missing = [f"--{k}" for k in ("depth", "mask", "intrinsics", "category") if getattr(a, k) is None]
         if missing:
             raise BadInput(f"--rgb (a full frame) needs {', '.join(missing)} too")
+        K = parse_intrinsics(a.intrinsics)  # first: a typo in a number is answered before images are read
         rgb, depth, mask = (read_image(getattr(a, k), f"--{k}") for k in ("rgb", "depth", "mask"))
-        K = parse_intrinsics(a.intrinsics)
         p = predict_frame(model, rgb, depth, mask, K, a.category, depth_scale=a.depth_scale,
                           instance=a.instance, pose_from=a.pose_from, seed=a.seed, refine=a.refine)  # fmt: skip
         category, frame = a.category, (rgb, opencv_to_ours(K))

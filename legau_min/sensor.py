@@ -103,8 +103,8 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
     valid = mask & np.isfinite(depth) & (depth > 0)
     n_valid = int(valid.sum())
     if n_valid < MIN_POINTS:
-        what = "all of them are 0 or NaN" if n_valid == 0 else f"only {n_valid} are valid"
-        raise BadInput(f"the mask has {n_mask} frame pixels and {what} in the depth map; at least {MIN_POINTS} "
+        what = "all of them are 0 or NaN" if n_valid == 0 else f"only {n_valid} {'is' if n_valid == 1 else 'are'} valid"
+        raise BadInput(f"the mask has {n_mask} frame pixel{'s' * (n_mask != 1)} and {what} in the depth map; at least {MIN_POINTS} "
                        "valid depth pixels are needed (is the depth registered to the colour image, in the "
                        "frame's resolution, with 0 or NaN only where there is no measurement?)")  # fmt: skip
     rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))

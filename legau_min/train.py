@@ -68,7 +68,7 @@ from .checkpoints import (  # noqa: F401 (re-exported: train.load_checkpoint and
 from .data import SAMPLES_DIR, LegauDataset
 from .devices import add_device_arg, module_device
 from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
-from .files import atomic_write, folder_lock
+from .files import atomic_write, check_writable_dir, check_writable_file, folder_lock
 from .losses import (
     FIELD_TERMS,
     LossWeights,
@@ -660,8 +660,15 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, 
     start, elapsed, best_score = 0, 0.0, -1.0
     if resume:
         if not last.exists():
+            if log_path.exists():  # killed before its first checkpoint: nothing to continue from
+                raise MissingFile(f"--resume: {out} holds a run that stopped before its first checkpoint (step "
+                                  f"{tc.ckpt_every}), so there is nothing to continue; start it again with --overwrite")  # fmt: skip
             raise MissingFile(f"--resume: no {last} to resume from; drop --resume to start a new run")
         model, blob = load_checkpoint(last, expect_config=cfg)
+        theirs = (blob.get("train_config") or {}).get("data")
+        if theirs is not None and Path(theirs).resolve() != Path(tc.data).resolve():
+            raise BadInput(f"--resume: {last} was trained on --data {theirs}, not {tc.data}; resume with its own "
+                           "--data, or start a new run in another --out")  # fmt: skip
         model = model.to(device)
         opt = make_optimizer(model, tc)
         if blob.get("optimizer") is None:
@@ -825,6 +832,8 @@ def _tc_from_args(a, **kw) -> TrainConfig:
     for option, least in (("steps", 1), ("batch_size", 1), ("warmup", 0), ("threads", 1), ("render_objects", 0),
                           ("render_views", 1), ("field_samples", 0)):  # fmt: skip
         check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
+    if not (math.isfinite(a.lr) and a.lr > 0):
+        raise BadInput(f"--lr must be a finite learning rate > 0, got {a.lr}")
     overrides = _json_arg(a.model, "--model", "Config")
     known_cfg = {f.name for f in fields(Config)}
     if set(overrides) - known_cfg:
@@ -876,6 +885,9 @@ def main(argv=None) -> int:
         check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
     if not a.max_minutes >= 0:
         raise BadInput(f"--max-minutes must be >= 0 (0: no budget), got {a.max_minutes}")
+    check_writable_dir(a.out, "--out")  # every output path is checked before the work, not after it
+    if a.export:
+        check_writable_file(a.export, "--export")
     tc = _tc_from_args(a, out=a.out, val_every=a.val_every, val_samples=a.val_samples, ckpt_every=a.ckpt_every,
                        log_every=a.log_every, max_minutes=a.max_minutes, cache=not a.no_cache, progress=not a.no_progress)  # fmt: skip
     r = train(tc, resume=a.resume, overwrite=a.overwrite)

@@ -260,3 +260,47 @@ def test_ordinary_writes_read_back_as_the_arrays(tmp_path):
 def test_every_command_answers_a_bad_option_in_one_line(capsys, command):
     line = assert_user_error(capsys, f"python -m legau_min {command}", command, "--no-such-option")
     assert "--no-such-option" in line or "required" in line  # the bad option, or a missing required one first
+
+
+def test_bad_output_paths_and_run_folders_get_one_line_before_the_work(capsys, tmp_path, tiny_ckpt, small_data):
+    """Every output path is checked before the work starts (a failure leaves nothing behind), and the run-folder
+    mistakes of --resume are named."""
+    blocker = tmp_path / "a_file"
+    blocker.write_text("x")
+    under = str(blocker / "sub")
+    assert_user_error(capsys, f"--out {under}: {blocker} is a file", "predict", "--checkpoint", str(tiny_ckpt),
+                      "--out", under)  # fmt: skip
+    assert_user_error(capsys, "--json", "predict", "--checkpoint", str(tiny_ckpt), "--out", str(tmp_path / "p"),
+                      "--json", str(tmp_path))  # fmt: skip
+    assert not (tmp_path / "p").exists()  # nothing half-written
+    assert_user_error(capsys, "--json", "eval", "--checkpoint", str(tiny_ckpt), "--json", under + "/r.json")
+    assert_user_error(capsys, "--export", "train", "--data", str(small_data), "--out", str(tmp_path / "r"),
+                      "--export", under + "/m.pt", "--steps", "1")  # fmt: skip
+    assert_user_error(capsys, "--out", "export-nocs", "--out", under)
+    assert_user_error(capsys, "--out", "demo", "--out", under)
+    assert_user_error(capsys, "--lr must be a finite learning rate > 0, got -1.0", "train", "--lr=-1", "--out",
+                      str(tmp_path / "r"))  # fmt: skip
+    assert_user_error(capsys, "focal lengths fx, fy must be finite and > 0", "predict", "--rgb", "x.png", "--depth",
+                      "d.png", "--mask", "m.png", "--category", "mug", "--intrinsics", "0,0,319.5,239.5",
+                      "--out", str(tmp_path / "p"))  # fmt: skip
+    assert not (tmp_path / "r").exists() and not (tmp_path / "p").exists()
+    # a run killed before its first checkpoint: --resume says to start it again with --overwrite
+    run = tmp_path / "killed"
+    run.mkdir()
+    (run / "log.jsonl").write_text('{"kind": "train", "step": 10}\n')
+    assert_user_error(capsys, "stopped before its first checkpoint", "train", "--data", str(small_data), "--config",
+                      "tiny", "--out", str(run), "--resume")  # fmt: skip
+    # --resume with other --data names both
+    from legau_min.train import TrainConfig, train
+
+    done = tmp_path / "done"
+    train(TrainConfig(config="tiny", data=str(small_data), out=str(done), steps=1, batch_size=2, render_objects=1,
+                      render_views=1, val_samples=0, val_every=0, progress=False), log=lambda m: None)  # fmt: skip
+    line = assert_user_error(capsys, "was trained on --data", "train", "--data", str(SAMPLES_DIR), "--config",
+                             "tiny", "--out", str(done), "--resume", "--steps", "2", "--batch-size", "2")  # fmt: skip
+    assert str(small_data) in line and str(SAMPLES_DIR) in line
+    # a garbage checkpoint: never PyTorch's advice to load it with weights_only=False
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a checkpoint at all")
+    line = assert_user_error(capsys, "truncated, damaged or not a torch file", "eval", "--checkpoint", str(junk))
+    assert "weights_only=False" not in line

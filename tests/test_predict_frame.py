@@ -178,3 +178,39 @@ def test_cli_on_frame_files(capsys, tmp_path, model, frame):
              mask=np.ones((64, 64), bool), K=frame["K_ours"])  # fmt: skip
     assert "full-frame K" in error(["predict", "--checkpoint", str(ck), "--input", str(tmp_path / "crop.npz"),
                                     "--category", "mug", "--out", str(out)])  # fmt: skip
+
+
+def test_implausible_depth_units_and_intrinsics_are_refused_in_one_line(model, frame):
+    """The defects a new user met: each returned a far-off pose with exit 0 before."""
+    rgb, mask, mm = frame["rgb"], frame["mask"], frame["depth_mm"]
+    with pytest.raises(BadInput, match=r"lies 0\.1 cm from the camera.*--depth-scale 1 would fit"):
+        predict_frame(model, rgb, frame["depth"], mask, K_CV, "mug", depth_scale=0.001)  # metres as millimetres
+    with pytest.raises(BadInput, match=r"--depth-scale 0\.0002 would fit"):
+        predict_frame(model, rgb, mm * 5, mask, K_CV, "mug", depth_scale=0.001)  # TUM: 5 steps per mm
+    with pytest.raises(BadInput, match="8-bit image"):
+        predict_frame(model, rgb, (mm // 10).astype(np.uint8), mask, K_CV, "mug", depth_scale=0.01)
+    with pytest.raises(BadInput, match=r"principal point \(577\.5, 577\.5\) lies outside the 640 x 480 frame"):
+        predict_frame(model, rgb, frame["depth"], mask, [319.5, 239.5, 577.5, 577.5], "mug")
+    for bad in ([0, 0, 319.5, 239.5], [-577.5, 577.5, 319.5, 239.5], [np.nan, 577.5, 319.5, 239.5]):
+        with pytest.raises(BadInput, match="positive focal lengths"):
+            predict_frame(model, rgb, frame["depth"], mask, bad, "mug")
+    one = np.zeros_like(mask)
+    one[tuple(np.argwhere(mask)[len(np.argwhere(mask)) // 2])] = True
+    with pytest.raises(BadInput, match=r"the mask has 1 frame pixel and only 1 is valid.*at least 16"):
+        predict_frame(model, rgb, frame["depth"], one, K_CV, "mug")  # not upsampled into 1,764 crop pixels
+    with pytest.raises(BadInput, match=r"all of them are 0 or NaN"):
+        predict_frame(model, rgb, np.zeros_like(frame["depth"]), mask, K_CV, "mug")
+    p = predict_frame(model, rgb, frame["depth"], mask, K_CV, " Mug ")  # names match case- and space-insensitively
+    assert p.filter["kept"] == mask.sum()
+
+
+def test_warnings_name_the_callers_line_not_torch(model, frame):
+    import warnings
+
+    depth = frame["depth"].copy()
+    c, _ = hand_crop({**frame, "depth": depth})
+    c["depth"][c["mask"]] = np.where(np.arange(c["mask"].sum()) % 7 == 0, np.nan, c["depth"][c["mask"]])
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        predict(model, c["rgb"], c["depth"], c["mask"], c["K"], "mug")
+    assert [x.filename for x in w] == [__file__] and "dropped" in str(w[0].message)
