@@ -77,6 +77,10 @@ ARMS = {
         weights={"geometry_to_trunk": 0.1},
     ),  # fmt: skip
     "nocs_from_field": Arm("a second NOCS pass reads the field at the first estimate", model={"nocs_from_field": True}),
+    "nocs_second_pass": Arm(
+        "nocs_from_field's control: the second pass reads the first estimate, not the field",
+        model={"nocs_second_pass": True},
+    ),
     "pose_reads_field": Arm("the pose head reads the field over the whole cube", model={"pose_reads_field": True}),
 }
 DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN

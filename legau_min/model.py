@@ -109,6 +109,7 @@ class Config:
     pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
     # --- couplings of the field to pose (need use_field; see LEGAU.forward) ---
     nocs_from_field: bool = False  # a second NOCS pass reads the decoded planes at the first NOCS estimate
+    nocs_second_pass: bool = False  # its control: the same second pass reading the first estimate, not the field
     pose_reads_field: bool = False  # the pose head reads the decoded planes over the whole cube, hidden side too
 
     @property
@@ -159,6 +160,10 @@ class Config:
             raise ValueError(f"Config.n_interp must be in [1, plane_res**2 = {self.n_local}], got {self.n_interp}")
         if len(self.gaussian_grid) != 3 or min(self.gaussian_grid) < 1:
             raise ValueError(f"Config.gaussian_grid must be three positive counts, got {self.gaussian_grid}")
+        if self.nocs_from_field and self.nocs_second_pass:
+            raise ValueError(
+                "Config.nocs_from_field and nocs_second_pass are two inputs of one second pass: choose one"
+            )
         if (self.nocs_from_field or self.pose_reads_field) and not self.use_field:
             raise ValueError("Config.nocs_from_field and pose_reads_field read the field: they need use_field=True")
         f = self.plane_upsample
@@ -699,22 +704,30 @@ class NOCSHead(nn.Module):
     what the canonical shape holds there, and the correction, not the sampling position, learns from it) and adds
     MLP([token, feature, field]) to the estimate. Its last layer starts at zero, so the untrained second pass
     returns the first. The NOCS loss reaches the planes, and through them the trunk's plane tokens, at full weight.
+    `Config.nocs_second_pass` is its control: the same second pass, the same size and the same supervision, fed
+    the first estimate itself (nocs - 0.5, without its gradient) instead of the field, so a gain of
+    nocs_from_field over it is the field's and not the extra pass's.
     """
 
     def __init__(self, cfg: Config):
         super().__init__()
         self.mlp = mlp([2 * cfg.width, cfg.head_hidden, cfg.head_hidden, 3])
-        if cfg.nocs_from_field:
-            self.second = mlp([2 * cfg.width + cfg.plane_channels, cfg.head_hidden, cfg.head_hidden, 3])
+        if cfg.nocs_from_field or cfg.nocs_second_pass:
+            extra = cfg.plane_channels if cfg.nocs_from_field else 3
+            self.second = mlp([2 * cfg.width + extra, cfg.head_hidden, cfg.head_hidden, 3])
             nn.init.zeros_(self.second[-1].weight)
             nn.init.zeros_(self.second[-1].bias)
 
     def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
         return 0.5 + self.mlp(torch.cat([point_tokens, point_feats], -1))
 
-    def correct(self, nocs, point_tokens, point_feats, planes) -> torch.Tensor:
-        """nocs (B, N, 3) first estimate; planes (B, 3, R', R', C_F) decoded, channels last -> nocs (B, N, 3)."""
-        f = sample_triplane(planes.permute(0, 1, 4, 2, 3), nocs.detach() - 0.5)  # (B, N, C_F)
+    def correct(self, nocs, point_tokens, point_feats, planes=None) -> torch.Tensor:
+        """nocs (B, N, 3) first estimate; planes (B, 3, R', R', C_F) decoded, channels last, or None (the control:
+        the estimate itself is the extra input) -> nocs (B, N, 3)."""
+        if planes is None:
+            f = nocs.detach() - 0.5  # (B, N, 3)
+        else:
+            f = sample_triplane(planes.permute(0, 1, 4, 2, 3), nocs.detach() - 0.5)  # (B, N, C_F)
         return nocs + self.second(torch.cat([point_tokens, point_feats, f], -1))
 
 
@@ -997,9 +1010,9 @@ class LEGAU(nn.Module):
         if cfg.nocs_from_field or cfg.pose_reads_field:
             decoded = self.gaussians.planes(x[:, : 3 * M].view(B, 3, R, R, -1))
         extras = {}
-        if cfg.nocs_from_field:
+        if cfg.nocs_from_field or cfg.nocs_second_pass:
             extras["nocs_first"] = nocs  # (B, N, 3) the first pass; training supervises both
-            nocs = self.nocs_head.correct(nocs, point_tokens, point_feats, decoded)
+            nocs = self.nocs_head.correct(nocs, point_tokens, point_feats, decoded if cfg.nocs_from_field else None)
         rot6d, dt, ds = self.pose_head(local, interp, nocs, p, decoded if cfg.pose_reads_field else None)
         out = LEGAUOutput(
             nocs=nocs,

@@ -396,7 +396,8 @@ def test_scale_grad_keeps_the_value_and_scales_the_gradient():
     "kw",
     [dict(), dict(use_field=False), dict(semantic_features=False), dict(use_text=False), dict(text_mode="cross"),
      dict(text_mode="cross1"), dict(use_field=False, use_text=False, semantic_features=False),
-     dict(nocs_from_field=True), dict(pose_reads_field=True)],
+     dict(nocs_from_field=True), dict(pose_reads_field=True), dict(nocs_second_pass=True),
+     dict(use_field=False, nocs_second_pass=True)],
 )  # fmt: skip
 def test_ablations_build_and_backpropagate(kw):
     m = build(make_cfg(**kw)).train()
@@ -427,7 +428,7 @@ def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they
     b = make_batch(2)
     base = build(make_cfg())
     ref = base(b)
-    for kw in (dict(nocs_from_field=True), dict(pose_reads_field=True)):
+    for kw in (dict(nocs_from_field=True), dict(pose_reads_field=True), dict(nocs_second_pass=True)):
         m = build(make_cfg(**kw), seed=1)
         missing, unexpected = m.load_state_dict(base.state_dict(), strict=False)
         assert not unexpected and missing and all(k.startswith(("nocs_head.second", "pose_head.")) for k in missing)
@@ -454,6 +455,18 @@ def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they
         feat = torch.cat([point_tokens[1, n], t.point_feats[1, n], f])
         want = first[1, n] + m.nocs_head.second(feat[None])[0]
         assert torch.allclose(out.nocs[1, n], want, atol=1e-5)
+    # the control's second pass reads the first estimate itself
+    m = build(make_cfg(nocs_second_pass=True), seed=2)
+    torch.nn.init.normal_(m.nocs_head.second[-1].weight, std=0.1)
+    out = m(b)
+    first = out.extras["nocs_first"]
+    t = m.tokens(b)
+    x = t.sequence
+    for blk in m.blocks:
+        x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
+    point_tokens = t.interp @ m.norm(x)[:, -M:]
+    want = first + m.nocs_head.second(torch.cat([point_tokens, t.point_feats, first - 0.5], -1))
+    assert torch.allclose(out.nocs, want, atol=1e-5)
     # the pose head's read positions: the grid read equals grid_sample at the 64 centres
     m = build(make_cfg(pose_reads_field=True), seed=3)
     ph = m.pose_head
@@ -463,7 +476,8 @@ def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they
     want = sample_triplane(field.permute(0, 1, 4, 2, 3), ph.read_centres.expand(2, -1, -1))
     assert ph.read_centres.shape == (64, 3) and torch.allclose(got, want, atol=1e-5)
     # the heads' losses reach the decoder's plane stage only through a coupling
-    for kw, reached in ((dict(), False), (dict(nocs_from_field=True), True), (dict(pose_reads_field=True), True)):
+    for kw, reached in ((dict(), False), (dict(nocs_from_field=True), True), (dict(pose_reads_field=True), True),
+                        (dict(nocs_second_pass=True), False)):  # fmt: skip
         m = build(make_cfg(**kw), seed=4).train()
         for mod in (getattr(m.nocs_head, "second", None), getattr(m.pose_head, "field_mix", None)):
             if mod is not None:
@@ -588,6 +602,10 @@ def test_bad_config_is_rejected():
     with pytest.raises(ValueError, match="finer than two Gaussians per decoded texel"):
         Config(plane_upsample=1, gaussian_grid=(17, 16, 16))  # 8 texels x 1: at most 16 per axis
     Config(plane_upsample=1, gaussian_grid=(16, 16, 16))  # the limit itself is allowed
+    with pytest.raises(ValueError, match="need use_field=True"):
+        Config(use_field=False, pose_reads_field=True)
+    with pytest.raises(ValueError, match="choose one"):
+        Config(nocs_from_field=True, nocs_second_pass=True)
 
 
 def test_untrained_plane_upsample_is_bilinear_interpolation_at_texel_centres():
