@@ -548,12 +548,13 @@ def plot_summary(summary: dict, path) -> None:
 def write_outputs(study: dict, runs: Path, out: Path) -> dict:
     summary = summarise(study, runs)
     out.mkdir(parents=True, exist_ok=True)
-    with atomic_write(out / "ablation.json", "w") as f:
+    name = study.get("name", "ablation")
+    with atomic_write(out / f"{name}.json", "w") as f:
         json.dump(summary, f, indent=1)
-    with atomic_write(out / "ablation.md", "w") as f:
+    with atomic_write(out / f"{name}.md", "w") as f:
         f.write(format_markdown(summary))
     if summary["arms"]:
-        plot_summary(summary, out / "ablation.png")
+        plot_summary(summary, out / f"{name}.png")
     return summary
 
 
@@ -671,7 +672,8 @@ def run_study(study: dict, runs: Path, out: Path, parallel: int, resume: bool, o
     summary = write_outputs(study, runs, out)
     if unfinished:
         log(f"unfinished (time budget): {', '.join(unfinished)}; `ablate --resume` with the same options continues")
-    log(f"wrote {out / 'ablation.json'}, {out / 'ablation.md'}, {out / 'ablation.png'}")
+    name = study.get("name", "ablation")
+    log(f"wrote {out / (name + '.json')}, {out / (name + '.md')}, {out / (name + '.png')}")
     summary["unfinished"] = unfinished
     return summary
 
@@ -687,6 +689,8 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="test", choices=("test", "val"),
                     help="the split of --test-data that scores the arms: test (the verdict) or val (screening; "
                          "choose there, report on test; default %(default)s)")  # fmt: skip
+    ap.add_argument("--name", default="ablation",
+                    help="file stem of the summary: OUT/NAME.json, .md, .png (default %(default)s)")  # fmt: skip
     ap.add_argument("--runs", default=None, help="where the run folders go (default: OUT/runs)")
     ap.add_argument("--arms", default="full,no_field,no_semantic,no_text,text_cross1,no_render,nocs_pose",
                     help="comma-separated arms (default %(default)s); see the module docstring")  # fmt: skip
@@ -719,6 +723,8 @@ def main(argv=None) -> int:
                        "(give at least 0.1, or 0 for no budget)")  # fmt: skip
     if a.resume and a.overwrite:
         raise BadInput("--resume and --overwrite contradict each other: choose one")
+    if not re.fullmatch(r"[\w.-]+", a.name):
+        raise BadInput(f"--name {a.name!r} must be a plain file stem (letters, digits, _ . -), e.g. ablation_5000")
     arms = [x.strip() for x in a.arms.split(",") if x.strip()]
     for name in arms:
         arm_spec(name)
@@ -751,7 +757,7 @@ def main(argv=None) -> int:
              "steps": a.steps,
              "batch_size": a.batch_size, "val_samples": a.val_samples, "arms": arms, "seeds": per_arm,
              "resamples": RESAMPLES, "bootstrap_seed": BOOTSTRAP_SEED, "threads_per_run": 1, "parallel": a.parallel,
-             "runs": str(runs), "recipe": f"train.TrainConfig defaults, config {a.config} (small: the shipped recipe)"}  # fmt: skip
+             "runs": str(runs), "name": a.name, "recipe": f"train.TrainConfig defaults, config {a.config} (small: the shipped recipe)"}  # fmt: skip
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
         s = run_study(study, runs, out, a.parallel, a.resume, a.overwrite, a.max_minutes)

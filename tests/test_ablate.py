@@ -139,6 +139,12 @@ def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data
     full = np.mean([r["overall"]["10deg5cm"] for r in s["arms"]["full"]["seeds"].values()])
     nof = np.mean([r["overall"]["10deg5cm"] for r in s["arms"]["no_field"]["seeds"].values()])
     assert lo <= mid <= hi and mid == pytest.approx(nof - full)  # equal samples per instance: the pooled difference
+    d = s["deltas"]["no_field"]
+    assert d["seeds"]["10deg5cm"][1] == pytest.approx(mid)  # the seed-resampling interval has the same centre
+    assert set(d["real"]) == {"10deg5cm", "5deg2cm", "IoU75"} and set(d["fronts"]) >= {"occluded", "unoccluded"}
+    assert s["small_categories"]  # one can instance: too few for an interval, and the tables say so
+    assert not any(d["real"].values())
+    assert "Too few test instances" in (out / "ablation.md").read_text()
     assert (out / "ablation.md").read_text().startswith("# Ablation: 3 steps")
     assert (out / "ablation.png").stat().st_size > 10_000
     runs = out / "runs"
@@ -152,6 +158,14 @@ def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data
         main(argv)
     with pytest.raises(BadInput, match="stale run of other settings"):
         main([*argv[:-4], "--steps", "4", "--val-samples", "2", "--resume"])
+    # screening on val, under another name: the same runs are stale for it (the split is part of a job)
+    with pytest.raises(BadInput, match="stale run of other settings.*split"):
+        main([*argv, "--split", "val", "--resume"])
+    v = tmp_path / "v"
+    assert main([*argv[:5], str(v), *argv[6:], "--split", "val", "--name", "screen"]) == 0
+    sv = json.loads((v / "screen.json").read_text())
+    assert sv["config"]["split"] == "val" and (v / "screen.md").read_text().startswith("# Ablation: 3 steps")
+    assert "val samples of" in (v / "screen.md").read_text()
 
 
 def test_resume_continues_a_half_finished_run_from_its_last_checkpoint(tiny_data, tmp_path, capsys):
