@@ -592,6 +592,81 @@ def plan(study: dict, runs: Path) -> list[dict]:
     return jobs
 
 
+TRAJECTORY_FREE = ("out", "threads", "val_every", "val_samples", "log_every", "ckpt_every", "max_minutes", "cache",
+                   "progress", "device", "splat_backend")  # fmt: skip
+"""TrainConfig fields that cannot change the weights a run ends with (every random choice of step s comes from
+[seed, s]; validation reads no training state); `--adopt` ignores them."""
+FIELD_ONLY = ("render_objects", "render_views", "field_samples")
+"""TrainConfig fields (with the field terms' LossWeights) that a model without a field never reads."""
+
+
+def adopt_differences(blob_tc: dict, settings: dict) -> list[str]:
+    """The recipe differences between a finished checkpoint's TrainConfig (as saved) and a train job's settings,
+    ignoring TRAJECTORY_FREE, and for a no-field job FIELD_ONLY and the field terms' weights; [] = the same run."""
+    from dataclasses import asdict
+
+    from .losses import FIELD_TERMS, LossWeights
+    from .train import TrainConfig
+
+    want = asdict(TrainConfig(config=settings["config"], data=settings["data"], steps=settings["steps"],
+                              batch_size=settings["batch_size"], seed=settings["seed"], model=dict(settings["model"]),
+                              weights=LossWeights(**settings.get("weights", {})), **settings["train"]))  # fmt: skip
+    no_field = settings["model"].get("use_field") is False
+    field_w = {"rgb", "ssim", "depth", "feature", "mask", "occupancy", "anchor", "render_to_trunk", "shape_to_trunk",
+               "geometry_to_trunk", "feature_grad_to_geometry", *FIELD_TERMS}  # fmt: skip
+    diffs = []
+    for k, v in want.items():
+        if k in TRAJECTORY_FREE or (no_field and k in FIELD_ONLY):
+            continue
+        theirs = blob_tc.get(k)
+        if k == "weights":
+            defaults = asdict(LossWeights())
+            for wk, wv in v.items():
+                if no_field and wk in field_w:
+                    continue
+                tv = (theirs or {}).get(wk, defaults[wk])  # a field added later: the file used its default
+                if tv != wv:
+                    diffs.append(f"weights.{wk}: {tv!r} vs {wv!r}")
+        elif k == "data":
+            if theirs is None or Path(theirs).resolve() != Path(v).resolve():
+                diffs.append(f"data: {theirs!r} vs {v!r}")
+        elif theirs != v:
+            diffs.append(f"{k}: {theirs!r} vs {v!r}")
+    return diffs
+
+
+def adopt(jobs: list[dict], specs: list[str]) -> None:
+    """--adopt ARM/seedK=CHECKPOINT: a run already trained with exactly the job's recipe becomes that job's run
+    (its last.pt; the job then only scores it). The checkpoint must have finished the job's steps and have been
+    trained with the same recipe (`adopt_differences`), else a BadInput names what differs."""
+    from .train import read_checkpoint
+
+    by_name = {j["name"]: j for j in jobs}
+    for spec in specs:
+        name, _, path = spec.partition("=")
+        if name not in by_name or not path:
+            raise BadInput(f"--adopt {spec!r}: give ARM/seedK=CHECKPOINT with a job of this study "
+                           f"({', '.join(by_name)})")  # fmt: skip
+        j = by_name[name]
+        if j["settings"]["kind"] != "train":
+            raise BadInput(f"--adopt {spec!r}: {name} is scored from another arm's checkpoints, not trained")
+        blob = read_checkpoint(path)
+        if blob["step"] != j["settings"]["steps"]:
+            raise BadInput(f"--adopt {spec!r}: the checkpoint stopped at step {blob['step']}, the study runs "
+                           f"{j['settings']['steps']}")  # fmt: skip
+        diffs = adopt_differences(blob.get("train_config") or {}, j["settings"])
+        if diffs:
+            raise BadInput(f"--adopt {spec!r}: trained with another recipe ({'; '.join(diffs)})")
+        folder = Path(j["folder"])
+        if (folder / "job.json").exists():
+            continue  # adopted (or run) before: --resume goes on from it
+        folder.mkdir(parents=True, exist_ok=True)
+        shutil.copyfile(path, folder / "last.pt")
+        with atomic_write(folder / "job.json", "w") as f:
+            json.dump({**j["settings"]}, f, indent=1)
+        (folder / "adopted_from.txt").write_text(f"{Path(path).resolve()}\n")
+
+
 def _check_folders(jobs: list[dict], resume: bool, overwrite: bool) -> list[dict]:
     """Refuse stale or unexpected run folders; returns the jobs still to run."""
     todo = []
@@ -617,9 +692,13 @@ def _check_folders(jobs: list[dict], resume: bool, overwrite: bool) -> list[dict
 
 
 def run_study(study: dict, runs: Path, out: Path, parallel: int, resume: bool, overwrite: bool,
-              max_minutes: float = 0.0, log=print) -> dict:  # fmt: skip
-    """Run every unfinished job of the study, `parallel` at a time, then write the summary. Returns it."""
+              max_minutes: float = 0.0, log=print, adopted=()) -> dict:  # fmt: skip
+    """Run every unfinished job of the study, `parallel` at a time, then write the summary. Returns it.
+    adopted: --adopt specs (runs already trained with a job's recipe; see `adopt`)."""
     jobs = plan(study, runs)
+    if adopted:
+        adopt(jobs, adopted)
+        resume = True  # an adopted run is continued (scored), like a half-finished one
     todo = _check_folders(jobs, resume, overwrite)
     done = {j["name"] for j in jobs} - {j["name"] for j in todo}
     if done:
@@ -712,6 +791,9 @@ def main(argv=None) -> int:
         help="wall-time budget of this invocation; unfinished runs continue with --resume (0 = none)",
     )
     ap.add_argument("--resume", action="store_true", help="skip finished runs, continue half-finished ones")
+    ap.add_argument("--adopt", action="append", default=[],
+                    help="ARM/seedK=CHECKPOINT: a run already trained with exactly that job's recipe (checked) is "
+                         "scored instead of trained again; repeatable")  # fmt: skip
     ap.add_argument("--overwrite", action="store_true", help="delete this study's run folders and start again")
     a = ap.parse_args(argv)
     check_int(a.steps, "--steps", 1)
@@ -760,7 +842,7 @@ def main(argv=None) -> int:
              "runs": str(runs), "name": a.name, "recipe": f"train.TrainConfig defaults, config {a.config} (small: the shipped recipe)"}  # fmt: skip
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     try:
-        s = run_study(study, runs, out, a.parallel, a.resume, a.overwrite, a.max_minutes)
+        s = run_study(study, runs, out, a.parallel, a.resume, a.overwrite, a.max_minutes, adopted=a.adopt)
     except KeyboardInterrupt:
         return 130
     print(format_markdown(s))

@@ -5,6 +5,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from legau_min import data
 from legau_min.ablate import arm_spec, instance_rates, is_real, main, paired_bootstrap, seed_bootstrap
@@ -195,3 +196,28 @@ def test_resume_continues_a_half_finished_run_from_its_last_checkpoint(tiny_data
     assert done.stat().st_mtime_ns == stamp  # the finished run is untouched
     assert "resumed" in (run / "train.out").read_text() and read_checkpoint(run / "last.pt")["step"] == 4
     assert json.loads((run / "result.json").read_text())["step"] == 4
+
+
+def test_adopt_scores_a_run_trained_with_the_jobs_recipe_and_refuses_another(tiny_data, tmp_path):
+    """--adopt: a finished run of exactly the job's recipe (trained apart, here with validation every step) is
+    scored, not trained again; one of another recipe, or unfinished, is refused naming the difference."""
+    from legau_min.train import TrainConfig, read_checkpoint, train
+
+    ext = tmp_path / "ext"
+    train(TrainConfig(config="tiny", data=str(tiny_data), out=str(ext), steps=3, batch_size=16, seed=0,
+                      val_every=1, val_samples=2, progress=False), log=lambda m: None)  # fmt: skip
+    out = tmp_path / "o"
+    argv = ["--config", "tiny", "--data", str(tiny_data), "--out", str(out), "--arms", "full", "--seeds", "0",
+            "--steps", "3", "--val-samples", "2"]  # fmt: skip
+    steps4 = [x if x != "3" else "4" for x in argv]
+    with pytest.raises(BadInput, match="stopped at step 3, the study runs 4"):
+        main([*steps4, "--adopt", f"full/seed0={ext / 'last.pt'}"])
+    coupled = [x if x != "full" else "nocs_from_field" for x in argv]
+    with pytest.raises(BadInput, match=r"trained with another recipe \(model: \{\} vs \{'nocs_from_field': True\}"):
+        main([*coupled, "--out", str(tmp_path / "o2"), "--adopt", f"nocs_from_field/seed0={ext / 'last.pt'}"])
+    assert main([*argv, "--adopt", f"full/seed0={ext / 'last.pt'}"]) == 0
+    run = out / "runs" / "full" / "seed0"
+    assert "step" not in (run / "train.out").read_text() if (run / "train.out").exists() else True  # not retrained
+    a, b = read_checkpoint(run / "last.pt"), read_checkpoint(ext / "last.pt")
+    assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])
+    assert json.loads((run / "result.json").read_text())["step"] == 3
