@@ -537,7 +537,8 @@ def plot_summary(summary: dict, path) -> None:
         ax.axhline(0, color="k", lw=0.8)
         ax.set_title(f"{m}: arm minus full")
         ax.set_ylabel("points")
-        ax.legend(fontsize=7, loc="lower left")
+        if len(names):
+            ax.legend(fontsize=7, loc="lower left")
     c = summary["config"]
     fig.suptitle(f"Ablation: {c['steps']} steps, batch {c['batch_size']}, {c.get('split', 'test')} split of {c['test_data']} "
                  "(dots: seeds; bars: their mean)")  # fmt: skip
