@@ -598,6 +598,11 @@ TRAJECTORY_FREE = ("out", "threads", "val_every", "val_samples", "log_every", "c
 """TrainConfig fields that cannot change the weights a run ends with (every random choice of step s comes from
 [seed, s]; validation reads no training state); `--adopt` ignores them."""
 FIELD_ONLY = ("render_objects", "render_views", "field_samples")
+FIELD_CONFIG = ("plane_channels", "plane_upsample", "gaussian_grid", "semantic_features", "decoder_hidden",
+                "field_from_points", "offset_cells", "scale_range", "init_opacity", "opacity_gain", "colour_from_points",
+                "nocs_from_field", "pose_reads_field")  # fmt: skip
+"""Config fields that only the field (the learnable planes, the Gaussian decoder) reads: a no-field model has
+no module they shape."""
 """TrainConfig fields (with the field terms' LossWeights) that a model without a field never reads."""
 
 
@@ -636,6 +641,30 @@ def adopt_differences(blob_tc: dict, settings: dict) -> list[str]:
     return diffs
 
 
+def model_differences(saved: dict, settings: dict) -> list[str]:
+    """The differences between a checkpoint's model Config (as saved) and the Config the job's preset and
+    overrides build today (a preset whose defaults changed since the file was written shows here, where the
+    job's overrides alone would look the same)."""
+    from dataclasses import asdict
+
+    from .checkpoints import ADDED_SWITCHES
+    from .train import TrainConfig
+
+    want = asdict(TrainConfig(config=settings["config"], model=dict(settings["model"])).model_config())
+    skip = {"mean_sizes", "image_encoder", "feature_dim"}  # filled in when built (registry sizes, encoder, its PCA)
+    if not want["use_field"]:
+        skip |= set(FIELD_CONFIG)
+    diffs = []
+    for k, v in want.items():
+        if k in skip:
+            continue
+        theirs = saved.get(k, ADDED_SWITCHES.get(k))
+        norm = lambda x: list(x) if isinstance(x, (list, tuple)) else x  # noqa: E731
+        if norm(theirs) != norm(v):
+            diffs.append(f"model.{k}: {theirs!r} vs {v!r}")
+    return diffs
+
+
 def adopt(jobs: list[dict], specs: list[str]) -> None:
     """--adopt ARM/seedK=CHECKPOINT: a run already trained with exactly the job's recipe becomes that job's run
     (its last.pt; the job then only scores it). The checkpoint must have finished the job's steps and have been
@@ -656,6 +685,7 @@ def adopt(jobs: list[dict], specs: list[str]) -> None:
             raise BadInput(f"--adopt {spec!r}: the checkpoint stopped at step {blob['step']}, the study runs "
                            f"{j['settings']['steps']}")  # fmt: skip
         diffs = adopt_differences(blob.get("train_config") or {}, j["settings"])
+        diffs += model_differences(blob["model_config"], j["settings"])
         if diffs:
             raise BadInput(f"--adopt {spec!r}: trained with another recipe ({'; '.join(diffs)})")
         folder = Path(j["folder"])
