@@ -19,7 +19,7 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     9. LEGAU                           the module that wires 3-8 together, and the checks on its input
 
 References: LEGAU (the paper); VGGT (alternating attention, qk-norm, LayerScale);
-EG3D (triplanes); DiT (adaLN-Zero conditioning); PointNet / PointNet++ (point encoder, farthest point
+EG3D (triplanes); DiT (adaLN conditioning); PointNet / PointNet++ (point encoder, farthest point
 sampling, grouping, inverse-distance feature propagation); Zhou et al. 2019 (6D rotations); GPV-Pose
 and AG-Pose (translation and size as residuals, y-first 6D decoding). Conventions: the README's "Conventions".
 
@@ -44,7 +44,8 @@ Choices the paper leaves open, decided here (each is repeated where it is implem
 - Text: `text_mode="cross1"` is the paper's cross-attention to a single text token (degenerate: with one
   key the softmax is 1 and every token receives the same vector); "cross" attends to all T prompt
   embeddings; "adaln" (default) modulates every sub-layer by a scale, shift and gate computed from the
-  text vector (adaLN-Zero, DiT), which changes each token differently.
+  text vector (DiT's adaLN, with the gate as 1 + g behind the branch's LayerScale), which changes each token
+  differently.
 """
 
 from __future__ import annotations
@@ -504,8 +505,12 @@ class AlternatingBlock(nn.Module):
 
     x: (B, G*M, C) with G groups of M tokens (the planes xy, xz, yz and the local tokens: G = 4, or G = 1
     without the field). Pre-norm, qk-norm, LayerScale (every branch starts scaled by 0.01). In "adaln" mode
-    the text vector (B, C) instead sets, per sub-layer, LN(x) (1 + scale) + shift and a gate (1 + g) on the
-    branch (adaLN-Zero: the modulation starts at zero, so the block starts text-blind and learns to listen).
+    the text vector (B, C) instead sets, per sub-layer, LN(x) (1 + scale) + shift and a gate on the branch:
+        x = x + ls (1 + g) f(LN(x) (1 + scale) + shift),
+    DiT's adaLN with the gate written as 1 + g behind LayerScale ls. Its linear map starts at zero, so the block
+    starts text-blind (scale, shift and g are 0), but not as an identity: the branch is ls f(LN(x)), small
+    because ls starts at 0.01. (DiT's adaLN-Zero starts its gate itself at 0, which silences the branch; that is
+    not what this computes.)
     """
 
     def __init__(self, cfg: Config):
