@@ -529,10 +529,18 @@ def plot_summary(summary: dict, path) -> None:
         ax.set_ylim(max(0, lo - 10) if where == "overall" else 0, 100)
     for ax, m in zip(axes[len(panels) :], DELTA_METRICS, strict=False):
         names = [n for n in arms if n in summary["deltas"]]
-        iv = 100 * np.asarray([summary["deltas"][n][m] for n in names], np.float64).reshape(-1, 3)
+        kinds = (
+            ("paired over instances, seeds pooled", False, "C3", -0.1),
+            ("also resampling the seeds", True, "C0", 0.1),
+        )
+        for label, seeds, colour, dx in kinds:
+            ivs = [summary["deltas"][n].get("seeds", {}).get(m) if seeds else summary["deltas"][n][m] for n in names]
+            if not len(names) or any(v is None for v in ivs):
+                continue
+            iv = 100 * np.asarray(ivs, np.float64).reshape(-1, 3)
+            ax.errorbar(np.arange(len(names)) + dx, iv[:, 1], yerr=[iv[:, 1] - iv[:, 0], iv[:, 2] - iv[:, 1]],
+                        fmt="o", color=colour, capsize=4, label=f"95 % interval: {label}")  # fmt: skip
         if len(names):
-            ax.errorbar(np.arange(len(names)), iv[:, 1], yerr=[iv[:, 1] - iv[:, 0], iv[:, 2] - iv[:, 1]], fmt="o",
-                        color="C3", capsize=4, label="arm - full, 95 % paired bootstrap interval")  # fmt: skip
             ax.set_xticks(np.arange(len(names)), names, rotation=30, ha="right", fontsize=8)
         ax.axhline(0, color="k", lw=0.8)
         ax.set_title(f"{m}: arm minus full")
