@@ -435,16 +435,19 @@ def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they
         out = m(b)
         for k in ("nocs", "rot6d", "translation", "size", "means", "opacities"):
             assert torch.equal(getattr(out, k), getattr(ref, k)), (kw, k)
+
+    def second_pass_model(**kw):  # its second pass moved off zero; -> model, output, tokens, refined sequence
+        m = build(make_cfg(**kw), seed=2)
+        torch.nn.init.normal_(m.nocs_head.second[-1].weight, std=0.1)
+        t = m.tokens(b)
+        x = t.sequence
+        for blk in m.blocks:
+            x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
+        return m, m(b), t, m.norm(x)
+
     # the NOCS correction, by hand: bilinear reads of the three decoded planes at the first estimate
-    m = build(make_cfg(nocs_from_field=True), seed=2)
-    torch.nn.init.normal_(m.nocs_head.second[-1].weight, std=0.1)
-    out = m(b)
+    m, out, t, x = second_pass_model(nocs_from_field=True)
     first = out.extras["nocs_first"]
-    t = m.tokens(b)
-    x = t.sequence
-    for blk in m.blocks:
-        x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
-    x = m.norm(x)
     M, R = m.cfg.n_local, m.cfg.plane_res
     planes = m.gaussians.planes(x[:, : 3 * M].view(2, 3, R, R, -1))  # (B, 3, R', R', C_F)
     point_tokens = t.interp @ x[:, -M:]
@@ -456,15 +459,9 @@ def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they
         want = first[1, n] + m.nocs_head.second(feat[None])[0]
         assert torch.allclose(out.nocs[1, n], want, atol=1e-5)
     # the control's second pass reads the first estimate itself
-    m = build(make_cfg(nocs_second_pass=True), seed=2)
-    torch.nn.init.normal_(m.nocs_head.second[-1].weight, std=0.1)
-    out = m(b)
+    m, out, t, x = second_pass_model(nocs_second_pass=True)
     first = out.extras["nocs_first"]
-    t = m.tokens(b)
-    x = t.sequence
-    for blk in m.blocks:
-        x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
-    point_tokens = t.interp @ m.norm(x)[:, -M:]
+    point_tokens = t.interp @ x[:, -M:]
     want = first + m.nocs_head.second(torch.cat([point_tokens, t.point_feats, first - 0.5], -1))
     assert torch.allclose(out.nocs, want, atol=1e-5)
     # the pose head's read positions: the grid read equals grid_sample at the 64 centres
