@@ -414,7 +414,9 @@ class LossWeights:
             + depth L_depth + feature L_feature + mask L_mask + occupancy L_occupancy + anchor L_anchor,
     and the gradient of the rendered terms (rgb, depth, feature, mask) that reaches the shared trunk is multiplied
     by `render_to_trunk`, that of the 3D terms (occupancy, anchor: `shape_losses`) by `shape_to_trunk` (the
-    Gaussian decoder itself gets all of both; see model.scale_grad).
+    Gaussian decoder itself gets all of both; see model.scale_grad); `geometry_to_trunk`, when set, gives the
+    rendered depth and silhouette a factor of their own (a coupling of the field to pose, off: it changed
+    nothing on val, data_samples/results/couplings.md).
 
     Why not the paper's plain sum: at this scale the weighted SSIM term was 86 % of the total loss and its gradient
     in the shared trunk about 20 times that of rotation + NOCS (`bench-train --grad-shares`), so the trunk

@@ -347,7 +347,8 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
     The rendered terms' gradient reaches the shared trunk scaled by `tc.weights.render_to_trunk`, the 3D terms'
     by `tc.weights.shape_to_trunk`: when the two differ, the splatted samples' Gaussians are decoded a second time
     from the same refined planes (the same values) behind the rendering factor (the decoder itself gets each
-    term's full gradient either way)."""
+    term's full gradient either way). With `geometry_to_trunk` set apart from `render_to_trunk`, the depth and
+    silhouette terms come from a render of their own, decoded behind that factor (a second splat)."""
     t0 = time.perf_counter()
     w = tc.weights
     if n_field is None:
