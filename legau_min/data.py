@@ -41,7 +41,7 @@ import json
 import os
 import shutil
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 
 import numpy as np
@@ -86,6 +86,8 @@ class Batch:
     sup_viewmat: torch.Tensor  # (B, V, 4, 4) canonical-to-camera, OpenCV axes
     sup_K: torch.Tensor  # (B, V, 3, 3) intrinsics of the supervision views, pixels
     surface: torch.Tensor | None = None  # (B, 2048, 3) the instance's true-surface points, canonical (the 3D target)
+    point_on_object: torch.Tensor | None = None  # (B, N) bool: the point's pixel is in the true visible mask
+    # (False only where a training artefact, DataConfig.mask_artefacts, made the mask bleed: no NOCS target there)
 
     def to(self, device) -> Batch:
         """A copy with every tensor moved to `device`."""
@@ -124,10 +126,19 @@ class DataConfig:
     diag: float | None = None  # a fixed metric bounding-box diagonal (metres) instead of the category's range
     min_visible: int = 40  # fewest visible pixels a sample may have (else the pose is redrawn)
     handle_min_pixels: int = 3  # a mug's handle counts as visible with at least this many visible pixels
+    # --- real masks and depth, for the training split only (make_dataset leaves val and test exact) ---
+    mask_artefacts: float = 0.0  # fraction of samples whose points come from a dilated, eroded or shifted mask
+    mask_artefact_px: int = 2  # ... by 1 to this many crop pixels (a frame's 3 px is about 1.3 px of a 64 px crop)
+    depth_holes: float = 0.0  # fraction of samples with depth holes (blobs over 0-20 % of the mask, and the edges)
 
     def __post_init__(self):
         if not 0 <= self.occlusion <= 1:
             raise ValueError(f"occlusion is a fraction of samples in [0, 1], got {self.occlusion}")
+        for name in ("mask_artefacts", "depth_holes"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} is a fraction of samples in [0, 1], got {getattr(self, name)}")
+        if self.mask_artefact_px < 1:
+            raise ValueError(f"mask_artefact_px must be >= 1 (crop pixels), got {self.mask_artefact_px}")
         if self.depth_noise < 0:
             raise ValueError(f"depth_noise is a standard deviation in metres (>= 0), got {self.depth_noise}")
         if self.diag is not None and not (np.isfinite(self.diag) and self.diag > 0):
@@ -196,6 +207,31 @@ def _background(rng, H, W) -> np.ndarray:
     return np.clip(img, 0, 1)
 
 
+def _real_mask_and_depth(depth, visible, K, R, t, size, rng, cfg: DataConfig):
+    """A training crop as a real sensor and detector give it -> (the mask the points come from, the depth).
+
+    The background gets the depth of a table under the object and a wall behind it (sensor.add_background), so
+    that what a bleeding mask drags in lies where it would; then, with probability cfg.mask_artefacts, the mask is
+    dilated, eroded or shifted by 1..mask_artefact_px pixels (one kind, drawn), and with probability
+    cfg.depth_holes the depth loses 0-20 % of the mask's pixels in blobs and every pixel within 3 px of the
+    silhouette (sensor.apply_artefact). The ground truth stays exact: the stored mask and NOCS are the true
+    visible ones, and a point on a pixel outside the true mask has no NOCS target (Batch.point_on_object).
+    """
+    from .sensor import add_background, apply_artefact
+
+    S = visible.shape[0]
+    ids = np.where(depth > 0, 1, 255).astype(np.uint8)  # the object and any occluder: rendered
+    depth = add_background(depth, ids, K, {"R": R, "t": t, "size": size}, rng)
+    mask = visible
+    if rng.uniform() < cfg.mask_artefacts:
+        kind = ("dilate", "erode", "shift")[int(rng.integers(3))]
+        _, mask = apply_artefact(depth, visible, kind, int(rng.integers(1, cfg.mask_artefact_px + 1)), rng)
+    if rng.uniform() < cfg.depth_holes:
+        depth, _ = apply_artefact(depth, visible, "holes", float(rng.uniform(0.0, 0.2)), rng)
+    assert mask.shape == (S, S)
+    return mask, depth
+
+
 def make_sample(mesh, category: str, rng: np.random.Generator, cfg: DataConfig) -> dict:
     """Draw one observed crop of `mesh` (canonical, diagonal 1) as a compact record (what the dataset stores).
 
@@ -247,10 +283,15 @@ def make_sample(mesh, category: str, rng: np.random.Generator, cfg: DataConfig) 
             occ_fraction = 1 - visible.sum() / full.sum()
             if visible.sum() < cfg.min_visible:
                 continue
+        points_mask = visible  # the pixels the points come from: a user's mask, exact unless an artefact is drawn
+        if cfg.mask_artefacts or cfg.depth_holes:
+            points_mask, depth = _real_mask_and_depth(depth, visible, K, R, t, extents * scale, rng, cfg)
         measured = depth > 0
         if cfg.depth_noise > 0:
             depth = np.where(measured, depth + rng.normal(0, cfg.depth_noise, depth.shape), 0.0)
-        vis_idx = np.flatnonzero(visible)
+        vis_idx = np.flatnonzero(points_mask & measured)
+        if len(vis_idx) < cfg.min_visible:
+            continue
         replace = len(vis_idx) < cfg.n_points
         pix = rng.choice(vis_idx, cfg.n_points, replace=replace)
         handle_visible = True
@@ -303,6 +344,7 @@ def decode_sample(rec: dict, text_emb: np.ndarray, category: int, instance: int,
         "category_id": torch.tensor(category, dtype=torch.int64),
         "text_emb": f(np.asarray(text_emb, dtype=np.float32)),
         "nocs": f(nocs),
+        "point_on_object": f(np.ascontiguousarray(rec["mask"].reshape(-1)[pix])),
         "R": f(rec["R"].astype(np.float32)),
         "t": f(rec["t"].astype(np.float32)),
         "size": f(rec["size"].astype(np.float32)),
@@ -326,7 +368,7 @@ def collate(items: list[dict]) -> Batch:
     out = {}
     for fdef in fields(Batch):
         vals = [it.get(fdef.name) for it in items]
-        if fdef.name == "surface" and any(v is None for v in vals):
+        if fdef.name in ("surface", "point_on_object") and any(v is None for v in vals):
             out[fdef.name] = None  # optional: rows from frames without a mesh carry none
             continue
         out[fdef.name] = vals if fdef.name == "sym" else torch.stack(vals)
@@ -539,10 +581,11 @@ def make_dataset(
         n_train = _write_split(tmp / "train", categories, instances_per_category, "train", samples_per_instance,
                                cfg, seed, progress)  # fmt: skip
         n_v = n_t = 0
+        exact = replace(cfg, mask_artefacts=0.0, depth_holes=0.0)  # held-out crops keep exact masks and depth
         if n_val > 0:
-            n_v = _write_split(tmp / "val", categories, n_val, "val", s_val, cfg, seed, progress)
+            n_v = _write_split(tmp / "val", categories, n_val, "val", s_val, exact, seed, progress)
         if test_instances_per_category > 0:
-            n_t = _write_split(tmp / "test", categories, test_instances_per_category, "test", s_test, cfg, seed,
+            n_t = _write_split(tmp / "test", categories, test_instances_per_category, "test", s_test, exact, seed,
                                progress)  # fmt: skip
     except BaseException as e:
         shutil.rmtree(tmp, ignore_errors=True)  # no half-written dataset, no .tmp folder, whatever went wrong
@@ -691,6 +734,13 @@ def _add_sample_args(ap):
         help="depth noise sigma in metres (default %(default)s; 0 turns it off)",
     )
     ap.add_argument("--full-so3", action="store_true", help="uniform rotations instead of tabletop poses")
+    ap.add_argument("--mask-artefacts", type=float, default=DataConfig.mask_artefacts,
+                    help="training split: fraction of samples whose points come from a dilated, eroded or shifted "
+                         "mask, over a table and a wall (default %(default)s)")  # fmt: skip
+    ap.add_argument("--mask-artefact-px", type=int, default=DataConfig.mask_artefact_px,
+                    help="... by 1 to this many crop pixels (default %(default)s)")  # fmt: skip
+    ap.add_argument("--depth-holes", type=float, default=DataConfig.depth_holes,
+                    help="training split: fraction of samples with depth holes, blobs and the edges (default %(default)s)")  # fmt: skip
     ap.add_argument("--points", type=int, default=DataConfig.n_points, help="points per sample (default %(default)s)")
     ap.add_argument("--crop", type=int, default=DataConfig.crop, help="crop side in pixels (default %(default)s)")
     ap.add_argument("--sup-views", type=int, default=DataConfig.sup_views,
@@ -701,8 +751,13 @@ def _add_sample_args(ap):
 
 
 def _cfg_from_args(a) -> DataConfig:
-    return DataConfig(crop=a.crop, n_points=a.points, sup_views=a.sup_views, sup_res=a.sup_res,
-                      occlusion=a.occlusion, depth_noise=a.depth_noise, full_so3=a.full_so3)  # fmt: skip
+    try:
+        return DataConfig(crop=a.crop, n_points=a.points, sup_views=a.sup_views, sup_res=a.sup_res,
+                          occlusion=a.occlusion, depth_noise=a.depth_noise, full_so3=a.full_so3,
+                          mask_artefacts=a.mask_artefacts, mask_artefact_px=a.mask_artefact_px,
+                          depth_holes=a.depth_holes)  # fmt: skip
+    except ValueError as e:
+        raise BadInput(str(e)) from e
 
 
 def make_data_main(argv=None) -> int:

@@ -358,13 +358,15 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
     scale = w.shape_to_trunk if shape_on else w.render_to_trunk
     out = model(b, image_features=feats, field_grad_scale=scale, field_rows=n_field)
     t1 = time.perf_counter()
+    on_object = getattr(b, "point_on_object", None)  # a bled point (a training artefact) has no NOCS target
+    on_object = None if on_object is None or bool(on_object.all()) else on_object
     terms = {
-        "nocs": nocs_loss(out.nocs, b.nocs, b.sym, beta=tc.weights.nocs_beta),
+        "nocs": nocs_loss(out.nocs, b.nocs, b.sym, on_object, beta=tc.weights.nocs_beta),
         # translation and size in canonical units (see the module docstring): scale = each object's diagonal
         **pose_losses(out.rot6d, out.translation, out.size, b.R, b.t, b.size, b.sym, scale=b.scale),
     }
     if "nocs_first" in out.extras:  # Config.nocs_from_field: both passes supervised, the mean keeps the weight
-        first = nocs_loss(out.extras["nocs_first"], b.nocs, b.sym, beta=tc.weights.nocs_beta)
+        first = nocs_loss(out.extras["nocs_first"], b.nocs, b.sym, on_object, beta=tc.weights.nocs_beta)
         terms["nocs"] = 0.5 * (terms["nocs"] + first)
     if stats is not None:
         stats["opaque_min"] = -1 if out.opacities is None else int((out.opacities.detach() >= 0.5).sum(1).min())

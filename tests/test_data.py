@@ -236,3 +236,40 @@ def test_split_counts_and_names_are_checked(tmp_path, capsys):
         data.LegauDataset(tmp_path / "b", "test")
     assert len(data.LegauDataset(tmp_path / "b" / "val")) == 1  # a split's own folder still works
     assert data.instance_seed(4, "test") == 2_000_004 and data.instance_seed(4, True) == HELD_OUT_SEED_OFFSET + 4
+
+
+def test_training_crops_with_real_masks_keep_the_truth_exact(tmp_path):
+    """DataConfig.mask_artefacts / depth_holes (the training split only): the points come from a corrupted mask
+    over a table and a wall, the stored mask and NOCS stay the true ones, the points off the true mask are flagged
+    (no NOCS target), val stays exact, and with the options off a sample is the same bytes as before."""
+    from legau_min.losses import nocs_loss
+
+    mesh = make_object("mug", 0)
+    for k in range(3):  # off: exactly the sample the default distribution draws
+        a = data.make_sample(mesh, "mug", np.random.default_rng([0, k]), data.DataConfig())
+        b = data.make_sample(mesh, "mug", np.random.default_rng([0, k]), data.DataConfig(mask_artefact_px=3))
+        assert all(np.array_equal(a[key], b[key]) for key in a)
+    cfg = data.DataConfig(mask_artefacts=1.0, depth_holes=0.5)
+    data.make_dataset(tmp_path / "d", ["mug"], 1, 24, 1, 4, seed=0, progress=False, cfg=cfg)
+    tr, va = data.LegauDataset(tmp_path / "d", "train"), data.LegauDataset(tmp_path / "d", "val")
+    assert tr.cfg.mask_artefacts == 1.0 and va.cfg.mask_artefacts == 0.0  # what each split's meta says
+    bt, bv = tr.batch(range(len(tr))), va.batch(range(len(va)))
+    assert bool(bv.point_on_object.all())
+    off = ~bt.point_on_object
+    assert off.any(1).sum() >= 3 and off.float().mean() < 0.2  # dilated or shifted masks add a rim of points
+    # the flag is the true mask at each point's pixel, and the points are real measurements (depth > 0)
+    for i in range(len(tr)):
+        rec = tr.record(i)
+        pix = rec["pix"].astype(np.int64)
+        assert np.array_equal(bt.point_on_object[i].numpy(), rec["mask"].reshape(-1)[pix])
+        assert (rec["depth"].reshape(-1)[pix] > 0).all()
+    assert (bt.depth[~bt.mask] > 0).float().mean() > 0.9  # the background has depth: a table and a wall
+    # the NOCS loss ignores the flagged points: equal to the loss over the on-object points alone, by hand
+    pred = torch.rand_like(bt.nocs)
+    i = int(off.any(1).nonzero()[0])
+    sel = bt.point_on_object[i]
+    got = nocs_loss(pred[i : i + 1], bt.nocs[i : i + 1], ["none"], bt.point_on_object[i : i + 1])
+    want = torch.nn.functional.smooth_l1_loss(pred[i][sel], bt.nocs[i][sel], beta=0.1)
+    assert torch.allclose(got, want, atol=1e-6)
+    with pytest.raises(ValueError, match="mask_artefacts is a fraction"):
+        data.DataConfig(mask_artefacts=1.5)

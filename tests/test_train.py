@@ -428,3 +428,25 @@ def test_one_learning_rate_schedule():
         warm, p = 3, (s - 3) / 57
         old = 2e-3 * (s + 1) / warm if s < warm else 2e-3 * (0.05 + 0.95 * 0.5 * (1 + math.cos(math.pi * p)))
         assert warmup_cosine(s, 60, 2e-3, warm, 0.05) == pytest.approx(old, rel=1e-15)
+
+
+def test_bled_points_get_no_nocs_target_in_training(tmp_path, enc, data):
+    """Batch.point_on_object False (a training artefact's bled pixel): loss_terms' NOCS term is the mean over the
+    other points only; all True (exact masks) gives exactly the unmasked loss."""
+    from legau_min.losses import nocs_loss
+
+    torch.manual_seed(0)
+    tc = tiny_tc(tmp_path, batch_size=3, render_objects=0, field_samples=0)
+    model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).eval()
+    idx, views = step_choices(0, tc, len(data), 8)
+    b, feats, targets = data.batch(idx)
+    assert bool(b.point_on_object.all())
+    plain = loss_terms(model, b, feats, targets, views, tc)["nocs"]
+    out = model(b, image_features=feats, field_rows=0)
+    assert torch.equal(plain, nocs_loss(out.nocs, b.nocs, b.sym, beta=tc.weights.nocs_beta))
+    flagged = replace(
+        b, point_on_object=torch.rand(b.point_on_object.shape, generator=torch.Generator().manual_seed(1)) > 0.3
+    )
+    got = loss_terms(model, flagged, feats, targets, views, tc)["nocs"]
+    want = nocs_loss(out.nocs, b.nocs, b.sym, flagged.point_on_object, beta=tc.weights.nocs_beta)
+    assert torch.allclose(got, want) and not torch.allclose(got, plain)
