@@ -16,7 +16,8 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     6. backbone         (sec. 3.5)     L alternating blocks: global attention, local attention, text step, MLP
     7. Gaussian decoder (sec. 3.6)     planes upsampled 8 -> 16, sampled at K = 16^3 grid centres, MLP to attributes
     8. NOCS and pose heads (sec. 3.7)  NOCS per point; rotation (6D), translation and size from pooled features
-    9. LEGAU                           the module that wires 3-8 together, and the checks on its input
+    9. LEGAU                           the module that wires 3-8 together
+    10. input checks                   check_batch: what a batch must hold, each mistake named
 
 References: LEGAU (the paper); VGGT (alternating attention, qk-norm, LayerScale);
 EG3D (triplanes); DiT (adaLN conditioning); PointNet / PointNet++ (point encoder, farthest point
@@ -859,69 +860,6 @@ def scale_grad(x: torch.Tensor, factor: float) -> torch.Tensor:
     return d + factor * (x - d)
 
 
-def _check(cond: bool, msg: str) -> None:
-    if not cond:
-        raise ValueError(msg)
-
-
-_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
-
-
-def check_batch(batch, cfg: Config, image_features: torch.Tensor | None = None) -> None:
-    """Raise a ValueError naming the field and the expected shape unless `batch` is a valid model input.
-
-    Reads rgb (B, 3, H, W) float, points (B, N, 3) float finite with N = cfg.n_points, uv (B, N, 2) float
-    finite, category_id (B,) integer in [0, n_categories), and text_emb (B, T, D = cfg.text_dim) float when the
-    text is used (it may be absent otherwise); and precomputed image_features (B, C_img, h, w) if given.
-    """
-    need = {
-        "rgb": "(B, 3, H, W) float image in [0, 1]",
-        "points": f"(B, {cfg.n_points}, 3) float camera-frame metres",
-        "uv": f"(B, {cfg.n_points}, 2) float pixel coordinates",
-        "category_id": "(B,) int64 category index",
-    }
-    if cfg.use_text:
-        need["text_emb"] = f"(B, T, {cfg.text_dim}) float prompt embeddings"
-    for name, what in need.items():
-        _check(isinstance(getattr(batch, name, None), torch.Tensor), f"batch.{name} must be a tensor {what}")
-    rgb, pts, uv, cat = batch.rgb, batch.points, batch.uv, batch.category_id
-    _check(rgb.ndim == 4 and rgb.shape[1] == 3, f"batch.rgb must be {need['rgb']}, got shape {tuple(rgb.shape)}")
-    B = rgb.shape[0]
-    for name, t, tail in (("points", pts, (cfg.n_points, 3)), ("uv", uv, (cfg.n_points, 2))):
-        _check(
-            t.ndim == 3 and t.shape[0] == B and tuple(t.shape[1:]) == tail,
-            f"batch.{name} must be {need[name]} with B = {B}, got shape {tuple(t.shape)} (Config.n_points = {cfg.n_points})",
-        )
-    for name in ("rgb", "points", "uv") + (("text_emb",) if cfg.use_text else ()):
-        t = getattr(batch, name)
-        _check(t.is_floating_point(), f"batch.{name} must be a float tensor, got dtype {t.dtype}")
-    _check(
-        bool(torch.isfinite(pts).all()),
-        "batch.points contains NaN or inf: drop invalid depth before sampling the points",
-    )
-    _check(bool(torch.isfinite(uv).all()), "batch.uv contains NaN or inf")
-    _check(
-        cat.shape == (B,) and cat.dtype in _INT_DTYPES,
-        f"batch.category_id must be {need['category_id']} with B = {B}, got shape {tuple(cat.shape)} dtype {cat.dtype}",
-    )
-    bad = cat[(cat < 0) | (cat >= cfg.n_categories)]
-    _check(
-        bad.numel() == 0,
-        f"batch.category_id has {bad.tolist()} outside the registry's [0, {cfg.n_categories}): use categories.category_id(name)",
-    )
-    if cfg.use_text:
-        txt = batch.text_emb
-        _check(
-            txt.ndim == 3 and txt.shape[0] == B and txt.shape[1] >= 1 and txt.shape[2] == cfg.text_dim,
-            f"batch.text_emb must be {need['text_emb']} with B = {B}, got shape {tuple(txt.shape)}",
-        )
-    if image_features is not None:
-        _check(
-            image_features.ndim == 4 and image_features.shape[0] == B,
-            f"image_features must be the encoder's (B = {B}, C_img, h, w) map, got shape {tuple(image_features.shape)}",
-        )
-
-
 class LEGAU(nn.Module):
     """The LEGAU network: forward(batch) -> LEGAUOutput.
 
@@ -1080,4 +1018,72 @@ class LEGAU(nn.Module):
         text_tokens, text_vec = self.text(batch.text_emb) if self.text is not None else (None, None)
         return LEGAUTokens(
             x, len(groups), p, centroid, point_feats, centre_idx, interp, point_rgb, text_tokens, text_vec
+        )
+
+
+# --------------------------------------------------------------------------------------------------
+# 10. Input checks (LEGAU.tokens runs check_batch first)
+# --------------------------------------------------------------------------------------------------
+
+
+def _check(cond: bool, msg: str) -> None:
+    if not cond:
+        raise ValueError(msg)
+
+
+_INT_DTYPES = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+
+
+def check_batch(batch, cfg: Config, image_features: torch.Tensor | None = None) -> None:
+    """Raise a ValueError naming the field and the expected shape unless `batch` is a valid model input.
+
+    Reads rgb (B, 3, H, W) float, points (B, N, 3) float finite with N = cfg.n_points, uv (B, N, 2) float
+    finite, category_id (B,) integer in [0, n_categories), and text_emb (B, T, D = cfg.text_dim) float when the
+    text is used (it may be absent otherwise); and precomputed image_features (B, C_img, h, w) if given.
+    """
+    need = {
+        "rgb": "(B, 3, H, W) float image in [0, 1]",
+        "points": f"(B, {cfg.n_points}, 3) float camera-frame metres",
+        "uv": f"(B, {cfg.n_points}, 2) float pixel coordinates",
+        "category_id": "(B,) int64 category index",
+    }
+    if cfg.use_text:
+        need["text_emb"] = f"(B, T, {cfg.text_dim}) float prompt embeddings"
+    for name, what in need.items():
+        _check(isinstance(getattr(batch, name, None), torch.Tensor), f"batch.{name} must be a tensor {what}")
+    rgb, pts, uv, cat = batch.rgb, batch.points, batch.uv, batch.category_id
+    _check(rgb.ndim == 4 and rgb.shape[1] == 3, f"batch.rgb must be {need['rgb']}, got shape {tuple(rgb.shape)}")
+    B = rgb.shape[0]
+    for name, t, tail in (("points", pts, (cfg.n_points, 3)), ("uv", uv, (cfg.n_points, 2))):
+        _check(
+            t.ndim == 3 and t.shape[0] == B and tuple(t.shape[1:]) == tail,
+            f"batch.{name} must be {need[name]} with B = {B}, got shape {tuple(t.shape)} (Config.n_points = {cfg.n_points})",
+        )
+    for name in ("rgb", "points", "uv") + (("text_emb",) if cfg.use_text else ()):
+        t = getattr(batch, name)
+        _check(t.is_floating_point(), f"batch.{name} must be a float tensor, got dtype {t.dtype}")
+    _check(
+        bool(torch.isfinite(pts).all()),
+        "batch.points contains NaN or inf: drop invalid depth before sampling the points",
+    )
+    _check(bool(torch.isfinite(uv).all()), "batch.uv contains NaN or inf")
+    _check(
+        cat.shape == (B,) and cat.dtype in _INT_DTYPES,
+        f"batch.category_id must be {need['category_id']} with B = {B}, got shape {tuple(cat.shape)} dtype {cat.dtype}",
+    )
+    bad = cat[(cat < 0) | (cat >= cfg.n_categories)]
+    _check(
+        bad.numel() == 0,
+        f"batch.category_id has {bad.tolist()} outside the registry's [0, {cfg.n_categories}): use categories.category_id(name)",
+    )
+    if cfg.use_text:
+        txt = batch.text_emb
+        _check(
+            txt.ndim == 3 and txt.shape[0] == B and txt.shape[1] >= 1 and txt.shape[2] == cfg.text_dim,
+            f"batch.text_emb must be {need['text_emb']} with B = {B}, got shape {tuple(txt.shape)}",
+        )
+    if image_features is not None:
+        _check(
+            image_features.ndim == 4 and image_features.shape[0] == B,
+            f"image_features must be the encoder's (B = {B}, C_img, h, w) map, got shape {tuple(image_features.shape)}",
         )
