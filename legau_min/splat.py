@@ -429,7 +429,7 @@ def _unbatch(out: RasterOutput, B) -> RasterOutput:
 
 def rasterize(
     means, quats, scales, opacities, colors, viewmat, K, width, height, *,
-    background=None, near_plane=0.01, eps2d=0.3, antialiased=False, tile_size=16,
+    background=None, near_plane=0.01, eps2d=0.3, antialiased=False, tile_size=16, reference=False,
 ) -> RasterOutput:  # fmt: skip
     """Render N 3D Gaussians into one image, or B sets of Gaussians into B images in one call.
 
@@ -445,10 +445,20 @@ def rasterize(
     background: (C,) (or (B, C)) added as T_final * background to every channel; None means zeros.
     near_plane: Gaussians whose centre has camera z <= near_plane are dropped. eps2d: px^2 added to the 2D
     covariance diagonal. antialiased: multiply opacity by sqrt(det / det_blurred) (gsplat's "antialiased"
-    mode). tile_size: gsplat's tile side, used by `rasterize_tiles`; the fast path lists pairs per ellipse
-    row instead and gives the same image for every tile size (see the module docstring).
-    Returns `RasterOutput` (color (H, W, C), alpha, depth, depth_accum (H, W), radii, means2d (N, 2)).
+    mode). reference: run the readable tiled renderer (`rasterize_tiles`, a Python loop over tiles: the code to
+    read, slow) instead of the fast path; both give the same image and gradients (tests/test_splat.py).
+    tile_size: the tile side of that reference path (gsplat's 16); the fast path has no tiles (it lists the
+    (Gaussian, pixel) pairs per ellipse row), so there the value is only checked.
+    Returns a `RasterOutput`: color (H, W, C) the premultiplied composited colours (plus T_final x background),
+    alpha (H, W) = 1 - T_final, the summed weights; depth (H, W) the expected depth sum(w z) / sum(w), 0 where
+    nothing is drawn; depth_accum (H, W) sum(w z); radii (N, 2) int32 and means2d (N, 2), the projected boxes
+    and centres. Inside, the fast path composites [colour, depth, 1] as C + 2 channels in one pass with a
+    hand-written backward (splat_fast.py): the channel of ones accumulates alpha.
     """
+    if reference:
+        return rasterize_tiles(means, quats, scales, opacities, colors, viewmat, K, width, height,
+                               background=background, near_plane=near_plane, eps2d=eps2d, antialiased=antialiased,
+                               tile_size=tile_size)  # fmt: skip
     B, C, viewmat, K, background = _check_inputs(
         means, quats, scales, opacities, colors, viewmat, K, width, height, background, near_plane, eps2d, tile_size
     )
@@ -461,7 +471,7 @@ def rasterize(
     return _unbatch(RasterOutput(*result, proj.radii, proj.means2d), B)
 
 
-# --- a look inside the fast path (notebook 02 and the benchmark count its pairs) ----------------------------
+# --- a look inside the fast path (notebook 03 and the benchmark count its pairs) ----------------------------
 
 
 def _ellipse_runs(proj: Projection, width: int, height: int):
@@ -478,7 +488,7 @@ def _pair_counts(args, res):
         return pair_counts(proj, res, res, thresholds())
 
 
-# --- a test scene (the tests, notebook 02 and splat_bench.py render it) -----------------------------------
+# --- a test scene (the tests, notebook 03 and splat_bench.py render it) -----------------------------------
 
 
 def bench_scene(n: int, width: int, height: int, channels: int, seed: int = 0, dtype=torch.float32):

@@ -8,6 +8,7 @@ transmittance stop, a plain front-to-back loop with a running product.
 from __future__ import annotations
 
 import math
+from functools import partial
 
 import numpy as np
 import pytest
@@ -168,12 +169,14 @@ def test_fast_path_matches_tiled_reference_values_and_grads():
     weights = [torch.rand(s, dtype=F64, generator=torch.Generator().manual_seed(i)) for i, s in
                enumerate([(35, 40, 4), (35, 40), (35, 40)])]  # fmt: skip
     grads = []
-    for fn in (rasterize, rasterize_tiles):
+    reference = partial(rasterize, reference=True)  # the public entry to the readable tiled renderer
+    for fn in (rasterize, rasterize_tiles, reference):
         out = fn(*params, viewmat, K, 40, 35, background=torch.full((4,), 0.3, dtype=F64), tile_size=16)
         loss = (out.color * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
         grads.append(torch.autograd.grad(loss, params) + tuple(out))
-    for a, b in zip(*grads):
+    for a, b, c in zip(*grads):
         torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
+        torch.testing.assert_close(c, b, rtol=0, atol=0)
 
 
 def test_image_does_not_depend_on_tile_size_or_depth_slabs(monkeypatch):
