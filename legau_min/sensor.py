@@ -93,9 +93,11 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
     depth (H, W) metres (0 or NaN: no measurement); mask (H, W) bool, a frame's (the rules count frame pixels);
     K (3, 3) the frame's intrinsics in this project's convention (pixel centres at i + 0.5); category: a
     registry name (its largest diagonal bounds the object).
-    report: {"mask_pixels", "kept", "dropped": {"invalid_depth", "edge_band", "depth_outlier"}, "edge_band_px"}. Raises BadInput, naming the counts and the minimum, when fewer than
-    MIN_POINTS pixels remain: after rule 1 (no valid depth: the depth map, its units or its registration), or
-    after all three.
+    report: {"mask_pixels", "kept", "dropped": {"invalid_depth", "edge_band", "depth_outlier"}, "edge_band_px"}.
+    Raises BadInput, naming the counts and the minimum, when fewer than MIN_POINTS pixels remain: after rule 1 (no
+    valid depth: the depth map, its units or its registration), or after all three. (The work runs on the mask's
+    bounding box with a margin; a mask that touches the frame's border loses that margin there, and the
+    neighbour shifts wrap around it: harmless unless the object touches two opposite borders.)
     """
     mask = np.asarray(mask, bool)
     depth = np.asarray(depth, np.float64)
@@ -161,9 +163,8 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
     # median depth step across the contact at most the jump) and lies, all of it (its 95th percentile), no
     # farther than `far` is part of it: a thin part cut off from the interior, such as a handle. Any other pixel
     # is kept only where some object pixel within EDGE_BAND_PX + 1 px in the image lies at its depth (within half
-    # the jump): the table at the contact line stays,
-    # the wall or table behind the silhouette goes (a region of both, joined where the table meets the wall,
-    # is split this way).
+    # the jump): the table at the contact line stays, the wall or table behind the silhouette goes (a region of
+    # both, joined where the table meets the wall, is split this way).
     rest = band & ~obj
     lab = depth_regions(np.where(rest, d, 0.0), rest, jump)
     pair_lab, pair_dz = [], []  # (region, depth step) of every 4-neighbour pair of a rest pixel and an object one
