@@ -419,7 +419,7 @@ class LossWeights:
     nothing on val, data_samples/results/couplings.md).
 
     Why not the paper's plain sum: at this scale the weighted SSIM term was 86 % of the total loss and its gradient
-    in the shared trunk about 20 times that of rotation + NOCS (`bench-train --grad-shares`), so the trunk
+    in the shared trunk many times that of rotation + NOCS (measured in data_samples/results/loss_balance.md), so the trunk
     learned to render and the pose of the objects with a front stalled (data_samples/results/loss_balance.md). Lowering
     the rgb weight alone also slows the decoder, whose parameters only the rendered terms train; a factor on
     the trunk's share leaves the decoder's learning untouched (Adam normalises its step) and sets the trunk's

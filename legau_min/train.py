@@ -22,9 +22,9 @@ Choices the paper leaves open (or that a CPU forces), decided here:
 - The loss balance (`LossWeights`, measured by `bench-train --grad-shares`): the rendered terms' gradient enters
   the shared trunk scaled by `render_to_trunk` (0.01; the Gaussian decoder gets all of it), the 3D terms' by
   `shape_to_trunk` (0.01: at 0.1 both pose and shape were worse on val, data_samples/results/field.md), and the decoder's gradient is
-  clipped apart from the rest's. Under the paper's plain sum the rendered terms sent the trunk about
-  10 times the gradient of the NOCS and pose terms and the clip scaled every step down about 4 times; the
-  objects with a front were then posed poorly (data_samples/results/loss_balance.md).
+  clipped apart from the rest's. Under the paper's plain sum the rendered terms send the trunk many
+  times the gradient of the NOCS and pose terms (the measured figure, with its command, is in
+  data_samples/results/loss_balance.md), and the objects with a front were posed poorly.
 - The field is watched: every step logs `opaque_min`, the fewest Gaussians with opacity >= 0.5 in a sample of the
   batch, and the log warns when a field has emptied (the collapse the first recipe showed in short runs).
 - Translation and size losses are L1 in canonical units (metres divided by the object's diagonal): in metres
