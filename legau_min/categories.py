@@ -11,6 +11,8 @@ diagonal 1. Fronts, fixed for every non-symmetric category:
   and the open screen rises from the hinge; a user sits on the +z side (front = +z).
 - camera: the lens points toward +z (front = +z) and the shutter button is on top (+y); the body is
   wider along x than it is tall.
+NOCS's own frame agrees on y up and on the mug's handle, but has the camera's lens and the laptop's user side at +x
+(nocs_format.NOCS_TO_OURS converts, for export-nocs and eval --nocs-dir).
 Symmetric categories (bottle, bowl, can: `y-cone`) have no front; their x axis is arbitrary and every
 metric and loss treats them as symmetric about y. A `y-cone` object is *not* symmetric upside down
 (bottles have a neck, bowls an open top, cans a rim and a tab), which is why they are not `y-cylinder`.

@@ -530,7 +530,7 @@ def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, see
     from .categories import sample_symmetry
     from .errors import UserError
     from .metrics import iou_3d, rotation_error_deg, translation_error_cm
-    from .nocs_format import CLASS_IDS, FRONT_ESTABLISHED, find_frames, read_frame
+    from .nocs_format import CLASS_IDS, find_frames, read_frame
     from .predict import predict_frame
 
     frames = find_frames(root)
@@ -566,14 +566,9 @@ def evaluate_nocs_dir(model, root, pose_from: str = "head", intrinsics=None, see
             for k in [k for k in m if "IoU" in k or k == "iou_mean"]:
                 del m[k]
     gt_from = "pose files" if has_size else "coord-map fits (no pose files: IoU left out)"
-    unsure = sorted({c for c in per["category"].tolist() if not FRONT_ESTABLISHED[c]})
     res["per_sample"] = per
     res["meta"] = {"frames": len(frames), "instances": int(len(per["category"])), "gt_from": gt_from,
                    "iou": has_size}  # fmt: skip
-    if not has_size and unsure:
-        res["meta"]["caveat"] = (f"{', '.join(unsure)}: NOCS's canonical front for these could not be established; "
-                                 "their rotation errors assume it equals this project's (README)")  # fmt: skip
-        log(f"note: {res['meta']['caveat']}")
     return res
 
 

@@ -12,17 +12,28 @@ load_mask), one frame = five files with a common prefix XXXX:
 - `XXXX_meta.txt`    one line per instance: `instance_id class_id model` (REAL275) or `instance_id class_id
                      synset model` (CAMERA). Class 0 is a distractor (skipped); 1-6 follow NOCS's synset order.
 Beside them this project writes `XXXX_pose.json`: {"K": 3 x 3 (OpenCV convention, pixel centres at integers),
-"instances": [{"instance_id", "class_id", "category", "R", "t", "size", "handle_visible" (mugs)}]}, the
-ground truth in this project's canonical frame (x_cam = R x + t, t the box centre in metres, size the box sides
-in metres; the coord maps are in the same frame: NOCS value = canonical coordinate / diagonal + 0.5).
+"frame": "NOCS", "instances": [{"instance_id", "class_id", "category", "R", "t", "size", "handle_visible" (mugs)}]},
+the ground truth in NOCS's canonical frame, like the coord maps (x_cam = R x + t, t the box centre in metres, size
+the box sides in metres along NOCS's axes; NOCS value = canonical coordinate / diagonal + 0.5), so that a NOCS user
+reads both without conversion. `read_frame` converts them to this project's frame (a pose file without "frame"
+predates this and is in ours).
+
+NOCS's canonical frames, and this project's (`NOCS_TO_OURS`, x_ours = C x_nocs):
+- Up is +y for every category. ShapeNetCore v1's README: "up direction is the +Y axis, and the front is the +X
+  axis"; NOCS flips z when it loads CAMERA's ShapeNet meshes and coord maps (hughw19/NOCS_CVPR2019 `utils.py`
+  load_mesh, "flip mesh to unity rendering"; `dataset.py`), leaving x and y. NOCS scores bottle, bowl and can as
+  symmetric about y (`utils.py` compute_RT_degree_cm_symmetry). Ours is y up too: C = I for them.
+- Mug: the handle is +x (HS-Pose `datasets/load_data.py`: "Y axis points upwards, x axis pass through the
+  handle"; SPD's mug mean shape, mentian/object-deformnet `assets/mean_points_emb.npy`, runs from x = -0.20 to
+  +0.38 with the handle at +x). Ours is +x: C = I.
+- Camera: the lens points to +x (SPD's camera mean shape has its barrel toward +x and a flat -x side; x is its
+  thinnest extent, as in HS-Pose's size prior). Laptop: the user's side is +x (in SPD's laptop mean shape the
+  hinge lies at x of about -0.2, the screen rises at -x and the base runs to +x). Ours is +z for both: C is the
+  rotation about y by -90 degrees, which takes NOCS's +x to our +z (and NOCS's +z to our -x).
 
 Frames of NOCS's own data have no pose file: the ground truth is then a similarity fit of the coord map to the
-depth (geometry.pose_from_nocs, RANSAC Umeyama), as NOCS derives its own. The fit's size only covers the visible
-part, so IoU is left out in that case. NOCS's object models come from ShapeNet (CAMERA) and its own scans
-(REAL275); their canonical frame agrees with ours on y up for the round categories (NOCS scores bottle, bowl and
-can as symmetric about y: utils.compute_RT_degree_cm_symmetry), but where the mug handle, the camera lens and the
-laptop hinge point in NOCS's frame could not be established from public sources here: `NOCS_TO_OURS` is the
-identity for them, and their rotation errors on NOCS's own data are reported with that caveat (README).
+depth (geometry.pose_from_nocs, RANSAC Umeyama), as NOCS derives its own, turned into our frame by C. The fit's
+size only covers the visible part, so IoU is left out in that case.
 """
 
 from __future__ import annotations
@@ -40,11 +51,29 @@ CLASS_IDS = {"bottle": 1, "bowl": 2, "camera": 3, "can": 4, "laptop": 5, "mug": 
 CLASS_NAMES = {v: k for k, v in CLASS_IDS.items()}
 CAMERA_INTRINSICS = (577.5, 577.5, 319.5, 239.5)  # NOCS CAMERA, OpenCV convention (pixel centres at integers)
 REAL275_INTRINSICS = (591.0125, 590.16775, 322.525, 244.11084)
-NOCS_TO_OURS = {c: np.eye(3) for c in CATEGORY_NAMES}
-"""Rotation taking NOCS's canonical frame of a category to ours (x_ours = C x_nocs). Identity: y up agrees for the
-round categories (NOCS's symmetry axis); for mug, camera and laptop NOCS's front could not be established."""
-FRONT_ESTABLISHED = {"bottle": True, "bowl": True, "can": True, "camera": False, "laptop": False, "mug": False}
+_Y_MINUS_90 = np.array([[0.0, 0.0, -1.0], [0.0, 1.0, 0.0], [1.0, 0.0, 0.0]])  # NOCS +x -> our +z, y kept
+NOCS_TO_OURS = {c: (_Y_MINUS_90 if c in ("camera", "laptop") else np.eye(3)) for c in CATEGORY_NAMES}
+"""Rotation C taking NOCS's canonical frame of a category to ours: x_ours = C x_nocs (the module docstring gives
+the sources). A pose x_cam = R x_ours + t is R C in NOCS's frame; the box sides are |C|^T size."""
 MIN_PIXELS = 40  # an instance with fewer visible pixels is left out (the dataset's min_visible)
+
+
+def coords_to_nocs_frame(nocs: np.ndarray, category: str) -> np.ndarray:
+    """NOCS values (..., 3) in our canonical frame -> the same points' values in NOCS's frame (centre 0.5 kept)."""
+    return (np.asarray(nocs, dtype=np.float64) - 0.5) @ NOCS_TO_OURS[category] + 0.5  # rows: x_nocs = C^T x_ours
+
+
+def pose_to_nocs_frame(R, size, category: str) -> tuple:
+    """A pose (R (3, 3), size (3,)) in our canonical frame -> (R C, |C|^T size): the same box in NOCS's frame."""
+    C = NOCS_TO_OURS[category]
+    return np.asarray(R) @ C, np.abs(C).T @ np.asarray(size)
+
+
+def pose_from_nocs_frame(R, size, category: str) -> tuple:
+    """The inverse of pose_to_nocs_frame: (R C^T, |C| size); size may be None (a coord fit)."""
+    C = NOCS_TO_OURS[category]
+    return np.asarray(R) @ C.T, None if size is None else np.abs(C) @ np.asarray(size)
+
 
 # --- encoding one frame --------------------------------------------------------------------------------------
 
@@ -106,11 +135,13 @@ def _read_png(path: Path) -> np.ndarray:
 
 
 def render_frame(objects: list[dict], K: np.ndarray, rng, width: int = 640, height: int = 480) -> dict:
-    """Render objects into one frame with a z-buffer -> {"rgb" uint8, "depth" metres, "ids" uint8, "nocs", "instances"}.
+    """Render objects into one frame with a z-buffer -> {"rgb" uint8, "depth" metres, "ids" uint8, "nocs",
+    "face", "categories", "instances"}, all in this project's canonical frame (write_frame turns it into NOCS's).
 
     objects: [{"mesh" (canonical, diagonal 1), "category", "model", "diag" (metres), "R", "t"}]; K: (3, 3) in this
-    project's convention. Instance ids are 1, 2, ... in the order given; an object with fewer than MIN_PIXELS
-    visible pixels is left out of the frame's instances (its pixels stay, as a distractor's would).
+    project's convention. Instance ids are 1, 2, ... in the order given (categories[k - 1] is id k's); face is the
+    mesh face index seen at each pixel (-1: none). An object with fewer than MIN_PIXELS visible pixels is left out
+    of the frame's instances (its pixels stay, as a distractor's would).
     """
     from .data import _background
     from .render import render_mesh
@@ -138,8 +169,8 @@ def render_frame(objects: list[dict], K: np.ndarray, rng, width: int = 640, heig
             handle = np.asarray(o["mesh"].metadata["face_part"]) == names.index("handle")
             rec["handle_visible"] = bool(handle[face[visible]].sum() >= 3)
         instances.append(rec)
-    return {"rgb": np.round(rgb * 255).astype(np.uint8), "depth": depth, "ids": ids, "nocs": nocs,
-            "instances": instances}  # fmt: skip
+    return {"rgb": np.round(rgb * 255).astype(np.uint8), "depth": depth, "ids": ids, "nocs": nocs, "face": face,
+            "categories": [o["category"] for o in objects], "instances": instances}  # fmt: skip
 
 
 def place_objects(meshes: list, rng, K: np.ndarray, width: int = 640, height: int = 480) -> list[dict]:
@@ -158,16 +189,27 @@ def place_objects(meshes: list, rng, K: np.ndarray, width: int = 640, height: in
 
 
 def write_frame(out: Path, prefix: str, frame: dict, K_opencv: np.ndarray) -> None:
-    """The five NOCS files of one frame plus its pose file, each written atomically."""
+    """The five NOCS files of one frame plus its pose file, each written atomically, in NOCS's canonical frame.
+
+    frame: render_frame's (our frame); each object's coord values and pose are turned into NOCS's frame here.
+    """
     mask = frame["ids"] != 255
+    nocs = np.array(frame["nocs"], dtype=np.float64)
+    for k, cat in enumerate(frame["categories"], 1):
+        on = frame["ids"] == k
+        nocs[on] = coords_to_nocs_frame(nocs[on], cat)
+    instances = []
+    for inst in frame["instances"]:
+        R, size = pose_to_nocs_frame(inst["R"], inst["size"], inst["category"])
+        instances.append({**inst, "R": R.tolist(), "size": size.tolist()})
     _write_png(out / f"{prefix}_color.png", frame["rgb"])
     _write_png(out / f"{prefix}_depth.png", np.round(frame["depth"] * 1000).clip(0, 65535).astype(np.uint16))
     _write_png(out / f"{prefix}_mask.png", frame["ids"])
-    _write_png(out / f"{prefix}_coord.png", encode_coord(frame["nocs"], mask))
+    _write_png(out / f"{prefix}_coord.png", encode_coord(nocs, mask))
     with atomic_write(out / f"{prefix}_meta.txt", "w") as f:
-        f.write("".join(f"{i['instance_id']} {i['class_id']} {i['model']}\n" for i in frame["instances"]))
+        f.write("".join(f"{i['instance_id']} {i['class_id']} {i['model']}\n" for i in instances))
     with atomic_write(out / f"{prefix}_pose.json", "w") as f:
-        json.dump({"K": np.asarray(K_opencv).tolist(), "instances": frame["instances"]}, f, indent=1)
+        json.dump({"K": np.asarray(K_opencv).tolist(), "frame": "NOCS", "instances": instances}, f, indent=1)
 
 
 def export_nocs(out, n_frames: int = 10, categories=None, objects_per_frame: int = 2, seed: int = 0,
@@ -242,12 +284,13 @@ def find_frames(root) -> list[Path]:
 
 
 def read_frame(prefix: Path, intrinsics=None) -> dict:
-    """One frame -> {"rgb", "depth" metres, "ids", "nocs" or None, "K" (OpenCV), "instances"}.
+    """One frame -> {"rgb", "depth" metres, "ids", "nocs" (the coord map as stored: NOCS's frame) or None,
+    "K" (OpenCV), "instances"}.
 
-    instances: the meta lines of a known class (1-6) whose id is in the mask, each with its ground truth: from
-    the pose file when there is one ("gt_from": "pose file"), else from the coord map fitted to the depth
-    ("coord fit", size None: a partial view's fit underestimates it). intrinsics: fx, fy, cx, cy (OpenCV) when
-    there is no pose file (default NOCS CAMERA's).
+    instances: the meta lines of a known class (1-6) whose id is in the mask, each with its ground truth in this
+    project's canonical frame: from the pose file when there is one ("gt_from": "pose file"), else from the coord
+    map fitted to the depth ("coord fit", size None: a partial view's fit underestimates it). intrinsics: fx, fy,
+    cx, cy (OpenCV) when there is no pose file (default NOCS CAMERA's).
     """
     from .geometry import intrinsics as make_K
     from .geometry import pose_from_nocs
@@ -269,6 +312,7 @@ def read_frame(prefix: Path, intrinsics=None) -> dict:
         try:
             pose = json.loads(paths["pose.json"].read_text())
             K = np.asarray(pose["K"], dtype=np.float64)
+            in_nocs_frame = pose.get("frame", "ours") == "NOCS"  # files written before the fronts were fixed: ours
             by_id = {int(i["instance_id"]): i for i in pose["instances"]}
         except (ValueError, KeyError, TypeError) as e:
             raise BadFile(f"cannot read {paths['pose.json']}: {type(e).__name__}: {e}; re-export it") from e
@@ -286,7 +330,10 @@ def read_frame(prefix: Path, intrinsics=None) -> dict:
             g = by_id.get(m["instance_id"])
             if g is None:
                 raise BadFile(f"{paths['pose.json']} has no instance {m['instance_id']} of {paths['meta.txt']}")
-            inst.update(R=np.asarray(g["R"]), t=np.asarray(g["t"]), size=np.asarray(g["size"]), gt_from="pose file",
+            R, size = np.asarray(g["R"], dtype=np.float64), np.asarray(g["size"], dtype=np.float64)
+            if in_nocs_frame:
+                R, size = pose_from_nocs_frame(R, size, cat)
+            inst.update(R=R, t=np.asarray(g["t"]), size=size, gt_from="pose file",
                         handle_visible=bool(g.get("handle_visible", True)))  # fmt: skip
         elif nocs is not None:
             sel = (ids == m["instance_id"]) & (depth > 0)
@@ -296,8 +343,8 @@ def read_frame(prefix: Path, intrinsics=None) -> dict:
             z = depth[rows, cols]
             pts = np.stack([(cols + 0.5 - Ko[0, 2]) / Ko[0, 0] * z, (rows + 0.5 - Ko[1, 2]) / Ko[1, 1] * z, z], 1)
             R, t, _, _, _ = pose_from_nocs(nocs[rows, cols], pts, seed=0)
-            C = NOCS_TO_OURS[cat]  # x_cam = R x_nocs + t = (R C^T) x_ours + t
-            inst.update(R=np.asarray(R) @ C.T, t=np.asarray(t), size=None, gt_from="coord fit")
+            R, _ = pose_from_nocs_frame(R, None, cat)  # x_cam = R x_nocs + t = (R C^T) x_ours + t
+            inst.update(R=R, t=np.asarray(t), size=None, gt_from="coord fit")
         else:
             raise MissingFile(f"{prefix.name}: neither {paths['pose.json'].name} nor {paths['coord.png'].name}: no "
                               "ground truth to score against")  # fmt: skip

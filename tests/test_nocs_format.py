@@ -13,9 +13,21 @@ from skimage.io import imread, imsave
 from legau_min.__main__ import main
 from legau_min.errors import BadFile
 from legau_min.metrics import rotation_error_deg
-from legau_min.nocs_format import CLASS_IDS, decode_coord, decode_depth, export_nocs, read_frame, read_meta
+from legau_min.nocs_format import (
+    CLASS_IDS,
+    decode_coord,
+    decode_depth,
+    export_nocs,
+    read_frame,
+    read_meta,
+    render_frame,
+    write_frame,
+)
 
 torch.set_num_threads(1)
+_X, _Y, _Z = np.eye(3)
+NOCS_AXES_IN_OURS = {c: np.eye(3) for c in CLASS_IDS}  # column i: NOCS's axis i in our canonical frame
+NOCS_AXES_IN_OURS["camera"] = NOCS_AXES_IN_OURS["laptop"] = np.stack([_Z, _Y, -_X], 1)  # NOCS +x (lens, user) = our +z
 SMALL = dict(width=320, height=240, intrinsics=(288.75, 288.75, 159.5, 119.5))  # CAMERA's camera at half size
 
 
@@ -88,13 +100,50 @@ def test_export_round_trip(exported, tmp_path):
             (tmp_path / f"{f}_{suffix}").write_bytes((out / f"{f}_{suffix}").read_bytes())
         fitted = read_frame(hidden, intrinsics=SMALL["intrinsics"])["instances"]
         assert len(with_pose) == len(fitted) == len(pose["instances"])
+        assert pose["frame"] == "NOCS"
         for g, w, c in zip(pose["instances"], with_pose, fitted):
-            assert np.allclose(w["R"], g["R"]) and np.allclose(w["t"], g["t"]) and np.allclose(w["size"], g["size"])
+            C = NOCS_AXES_IN_OURS[g["category"]]  # the file is in NOCS's frame: R_file = R_ours C
+            assert np.allclose(w["R"] @ C, g["R"]) and np.allclose(w["t"], g["t"])
+            assert np.allclose(np.abs(C).T @ w["size"], g["size"])
             assert float(rotation_error_deg(c["R"][None], w["R"][None], ["none"])[0]) < 2.0, g["category"]
             assert np.linalg.norm(c["t"] - w["t"]) < 0.004, g["category"]
     # the coord map's z is stored flipped: decoding undoes it
     assert decode_coord(np.array([[[255, 0, 255]]], np.uint8)).tolist() == [[[1.0, 0.0, 0.0]]]
     assert decode_depth(np.array([[[232, 3, 0]]], np.uint8))[0, 0] == pytest.approx(1.0)  # 3 * 256 + 232 mm
+
+
+@pytest.mark.parametrize("category, front, back", [("camera", "lens", "body"), ("laptop", "base", "lid"),
+                                                   ("mug", "handle", "body")])  # fmt: skip
+def test_exported_fronts_follow_nocs(tmp_path, category, front, back):
+    """NOCS's fronts, found from the mesh's own parts in the written coord map: a camera's lens, a laptop's base
+    (the user's side; its lid stands at the back) and a mug's handle all lie at high NOCS x (SPD's mean shapes,
+    HS-Pose), and read_frame gives back the pose the frame was rendered with."""
+    from legau_min.data import instance_seed
+    from legau_min.geometry import intrinsics
+    from legau_min.predict import opencv_to_ours
+    from legau_min.shapes import make_object
+
+    mesh = make_object(category, instance_seed(0, "test"))
+    c, s = np.cos(np.radians(30)), np.sin(np.radians(30))
+    R = np.array([[1, 0, 0], [0, c, -s], [0, s, c]]) @ np.diag(
+        [1.0, -1.0, -1.0]
+    )  # upright, our +z toward us, 30 deg down
+    if category == "mug":  # turned by -45 deg about its up axis: the handle (our +x) comes half toward us
+        h = np.sqrt(0.5)
+        R = R @ np.array([[h, 0, -h], [0, 1, 0], [h, 0, h]])
+    K_cv = intrinsics(*SMALL["intrinsics"])
+    obj = {"mesh": mesh, "category": category, "model": "m", "diag": 0.3, "R": R, "t": np.array([0.0, 0.0, 0.8])}
+    frame = render_frame([obj], opencv_to_ours(K_cv), np.random.default_rng(0), SMALL["width"], SMALL["height"])
+    write_frame(tmp_path, "0000", frame, K_cv)
+    coord = decode_coord(imread(tmp_path / "0000_coord.png"))
+    names, face_part = mesh.metadata["part_names"], np.asarray(mesh.metadata["face_part"])
+    seen = frame["ids"] == 1
+    part = np.where(seen, face_part[np.maximum(frame["face"], 0)], -1)
+    x_front, x_back = coord[part == names.index(front), 0], coord[part == names.index(back), 0]
+    assert len(x_front) >= 30 and len(x_back) >= 30
+    assert np.median(x_front) > 0.6 and np.median(x_front) > np.median(x_back) + 0.15, (category, np.median(x_front))
+    back_read = read_frame(tmp_path / "0000")["instances"][0]
+    assert np.allclose(back_read["R"], R) and np.allclose(back_read["size"], mesh.extents * 0.3)
 
 
 def test_eval_nocs_dir_cli(capsys, exported, tmp_path):
@@ -120,7 +169,7 @@ def test_eval_nocs_dir_cli(capsys, exported, tmp_path):
                  "288.75,288.75,159.5,119.5", "--json", str(tmp_path / "f.json")]) == 0  # fmt: skip
     f = json.loads((tmp_path / "f.json").read_text())
     assert f["overall"]["n"] == n and not f["meta"]["iou"] and not any("IoU" in k for k in f["overall"])
-    assert "caveat" in f["meta"] and "laptop, mug" in f["meta"]["caveat"]
+    assert "caveat" not in f["meta"]
     assert "AUC@IoU" not in capsys.readouterr().out
     (tmp_path / "empty").mkdir()
     assert main(["eval", "--nocs-dir", str(tmp_path / "empty")]) == 2
