@@ -19,7 +19,8 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
 
 Layout: the run folders are RUNS/<arm>/seed<k>/ (a `train` run folder: last.pt, log.jsonl, train.out, plus
 job.json, the job's settings, result.json, its scores, and samples.npz, its per-sample errors). The summary
-goes to OUT/ablation.json, OUT/ablation.md and OUT/ablation.png. `--resume` skips finished runs (result.json
+goes to OUT/ablation.json, OUT/ablation.md and OUT/ablation.png, and every run's per-sample errors to
+OUT/ablation_samples.npz (`bundle_samples`; `load_samples` reads it back). `--resume` skips finished runs (result.json
 present), continues half-finished ones from last.pt (exact: train's resume) and refuses a run folder whose
 job.json names other settings (a stale run).
 
@@ -554,12 +555,57 @@ def plot_summary(summary: dict, path) -> None:
         fig.savefig(f, format="png")
 
 
+SAMPLE_KEYS = ("rot_deg", "trans_cm", "iou")  # what differs between runs; the rest describes the test samples
+
+
+def bundle_samples(study: dict, runs: Path, path) -> int:
+    """Every finished run's per-sample errors in one small .npz (what a reader needs to redo the statistics
+    without the run folders): "instance", "category", "handle_visible", "occluded" once (every run scores the
+    same test samples in the same order: checked), and "ARM/seedK/rot_deg", ".../trans_cm", ".../iou" (float32)
+    per run. Returns the number of runs written."""
+    arrays, first = {}, None
+    for name, seeds in study["seeds"].items():
+        for k in seeds:
+            f = runs / name / f"seed{k}" / "samples.npz"
+            if not f.exists():
+                continue
+            with np.load(f) as z:
+                s = {key: z[key] for key in z.files}
+            if first is None:
+                first = s
+                arrays.update({key: np.asarray(s[key]) for key in ("instance", "category", "handle_visible",
+                                                                     "occluded") if key in s})  # fmt: skip
+            elif not np.array_equal(s["instance"], first["instance"]):
+                raise BadInput(f"{f}: its test samples are not those of the other runs; score every arm on one split")
+            for key in SAMPLE_KEYS:
+                arrays[f"{name}/seed{k}/{key}"] = np.asarray(s[key], np.float32)
+    with atomic_write(Path(path)) as fh:
+        np.savez_compressed(fh, **arrays)
+    return sum(key.endswith("/iou") for key in arrays)
+
+
+def load_samples(path) -> dict[str, list[dict]]:
+    """bundle_samples's file -> {arm: [one dict per seed, in seed order, with the sample arrays]}, the `samples`
+    that instance_rates, paired_bootstrap and seed_bootstrap take."""
+    with np.load(path) as z:
+        shared = {key: z[key] for key in z.files if "/" not in key}
+        runs = {}
+        for key in z.files:
+            if "/" in key:
+                arm, seed, what = key.split("/")
+                runs.setdefault(arm, {}).setdefault(int(seed[4:]), dict(shared))[what] = z[key]
+    return {arm: [by_seed[k] for k in sorted(by_seed)] for arm, by_seed in runs.items()}
+
+
 def write_outputs(study: dict, runs: Path, out: Path) -> dict:
+    """OUT/NAME.json (the summary), NAME.md (its tables), NAME.png (its figure), NAME_samples.npz (bundle_samples)."""
     summary = summarise(study, runs)
     out.mkdir(parents=True, exist_ok=True)
     name = study.get("name", "ablation")
     with atomic_write(out / f"{name}.json", "w") as f:
         json.dump(summary, f, indent=1)
+    if summary["arms"]:
+        bundle_samples(study, runs, out / f"{name}_samples.npz")
     with atomic_write(out / f"{name}.md", "w") as f:
         f.write(format_markdown(summary))
     if summary["arms"]:

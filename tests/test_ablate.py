@@ -8,7 +8,16 @@ import pytest
 import torch
 
 from legau_min import data
-from legau_min.ablate import arm_spec, instance_rates, is_real, main, paired_bootstrap, seed_bootstrap
+from legau_min.ablate import (
+    SAMPLE_KEYS,
+    arm_spec,
+    instance_rates,
+    is_real,
+    load_samples,
+    main,
+    paired_bootstrap,
+    seed_bootstrap,
+)
 from legau_min.errors import BadInput, MissingFile
 
 
@@ -149,6 +158,19 @@ def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data
     assert (out / "ablation.md").read_text().startswith("# Ablation: 3 steps")
     assert (out / "ablation.png").stat().st_size > 10_000
     runs = out / "runs"
+    # the bundle of per-sample errors gives back each run's samples.npz, and with them the same statistics
+    bundled = load_samples(out / "ablation_samples.npz")
+    assert set(bundled) == {"full", "no_field"} and len(bundled["full"]) == 2
+    for arm in ("full", "no_field"):
+        for k in (0, 1):
+            with np.load(runs / arm / f"seed{k}" / "samples.npz") as z:
+                for key in ("instance", "category", "occluded", "rot_deg", "trans_cm", "iou"):
+                    assert np.allclose(bundled[arm][k][key], z[key]) if key in SAMPLE_KEYS else \
+                        np.array_equal(bundled[arm][k][key], z[key])  # fmt: skip
+    again = paired_bootstrap(
+        instance_rates(bundled["no_field"], "10deg5cm"), instance_rates(bundled["full"], "10deg5cm")
+    )
+    assert again == pytest.approx([lo, mid, hi])
     stamps = {p: p.stat().st_mtime_ns for p in runs.glob("*/seed*/result.json")}
     assert len(stamps) == 4
     capsys.readouterr()
