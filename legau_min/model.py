@@ -702,7 +702,7 @@ class NOCSHead(nn.Module):
 
     forward(point_tokens (B, N, C) refined tokens interpolated to the points, point_feats (B, N, C) the
     pre-transformer fused features (skip connection: the tokens are coarse, the points are not))
-    -> nocs (B, N, 3), 0.5 + MLP(.), so the untrained head predicts the cube's centre.
+    -> nocs (B, N, 3), 0.5 + MLP(.): a residual around the cube's centre (untrained, it scatters around 0.5).
 
     With `Config.nocs_from_field` (a coupling of the field to the correspondence, the paper's "participates in
     fusion" made concrete): `correct(nocs, point_tokens, point_feats, planes)` reads the decoded planes at each
