@@ -950,6 +950,60 @@ def grad_shares(model: LEGAU, data: TrainData, tc: TrainConfig, steps=range(5)) 
             **{k: mean(acc[k]) for k in ("grad_pose", "grad_render", "grad_total", "clip_scale")}}  # fmt: skip
 
 
+def clip_effect(model: LEGAU, data: TrainData, tc: TrainConfig, steps: int = 20) -> dict:
+    """What gradient clipping does to AdamW's steps: `steps` optimiser steps from `model`'s weights (a fresh AdamW
+    each time, lr tc.lr held constant, the batches of steps 0..steps-1 of tc.seed) in four runs:
+
+    - "clipped": as training clips (train.clip_gradients with tc's grad_clip and clip_per_branch);
+    - "raw": no clipping;
+    - "steady": no clipping, every gradient times the clipped run's mean factor min(1, grad_clip / norm) (per
+      branch when tc clips per branch): a factor that does not vary;
+    - "other_batches": no clipping, the batches of seed tc.seed + 1 (the yardstick: how different two runs are).
+
+    Returns {"factor_mean", "factor_std", "factor_min", "factor_max"} of the clipped run's factor (the rest's, when
+    per branch) and, for each run against "raw", the relative difference |d - d_raw| / |d_raw| and the cosine of
+    the total weight change d, and "length": |d_clipped| / |d_raw|. Under Adam a constant factor cancels (up to
+    eps and weight decay), so "steady" stays close to "raw"; clipping matters only through how its factor varies.
+    """
+    import copy
+
+    start = copy.deepcopy(model.state_dict())
+
+    def run(grad_clip: float, factors=None, seed: int = tc.seed):
+        model.load_state_dict(start)
+        model.train()
+        t = replace(tc, grad_clip=grad_clip, seed=seed, warmup=0, steps=10**9, min_lr_ratio=1.0)
+        opt = make_optimizer(model, t)
+        field_ids = {id(p) for p in _params_of(model, FIELD_MODULES)}
+        scale = lambda f: lambda g: g * f  # noqa: E731 (one hook per parameter, its branch's factor)
+        hooks = [p.register_hook(scale(factors[id(p) in field_ids])) for p in model.parameters()
+                 if p.requires_grad] if factors else []  # fmt: skip
+        norms = []
+        for step in range(steps):
+            r = train_step(model, opt, data, step, t)
+            norms.append((r["grad_norm"], r.get("grad_norm_field")))
+        for h in hooks:
+            h.remove()
+        delta = torch.cat([(p.detach() - start[k]).flatten().double() for k, p in model.state_dict().items()
+                           if p.dtype.is_floating_point])  # fmt: skip
+        return delta, norms
+
+    clipped, norms = run(tc.grad_clip)
+    split = tc.clip_per_branch and norms[0][1] is not None
+    rest = np.array([math.sqrt(max(a**2 - (f or 0.0) ** 2, 0.0)) if split else a for a, f in norms])
+    f_rest = np.minimum(1.0, tc.grad_clip / rest)
+    f_field = np.minimum(1.0, tc.grad_clip / np.array([f for _, f in norms])) if split else f_rest
+    raw, _ = run(0.0)
+    steady, _ = run(0.0, {False: float(f_rest.mean()), True: float(f_field.mean())})
+    other, _ = run(0.0, seed=tc.seed + 1)
+    out = {"factor_mean": float(f_rest.mean()), "factor_std": float(f_rest.std()), "factor_min": float(f_rest.min()),
+           "factor_max": float(f_rest.max()), "length": float(clipped.norm() / raw.norm())}  # fmt: skip
+    for name, d in (("clipped", clipped), ("steady", steady), ("other_batches", other)):
+        out[name] = {"rel_diff": float((d - raw).norm() / raw.norm()), "cosine": float(d @ raw / d.norm() / raw.norm())}
+    model.load_state_dict(start)
+    return out
+
+
 def format_grad_shares(r: dict) -> str:
     """The table `bench-train --grad-shares` prints: per term its weighted loss and trunk-gradient norm, with shares."""
     lt, gt = sum(r["loss"].values()), sum(r["grad"].values())
@@ -960,7 +1014,8 @@ def format_grad_shares(r: dict) -> str:
     lines.append(f"{'total':<10}{lt:>14.4f}{'':>8}{r['grad_total']:>17.4f}")
     ratio = r["grad_render"] / max(r["grad_pose"], 1e-12)
     lines.append(f"trunk gradient norm: NOCS + pose terms {r['grad_pose']:.4f}, field terms (rendered and 3D) {r['grad_render']:.4f} "
-                 f"(ratio {ratio:.2f}); the clipping scales the trunk's step by {r['clip_scale']:.3f} on average")  # fmt: skip
+                 f"(ratio {ratio:.2f}); the clipping scales the trunk's gradient by {r['clip_scale']:.3f} on average "
+                 "(under Adam not its step: --clip-effect)")  # fmt: skip
     trunk = ", ".join(SHARED_TRUNK)
     lines.append(f"(shares of the gradient: each term's norm over the sum of the terms' norms; the trunk: {trunk})")
     return "\n".join(lines)
@@ -975,6 +1030,8 @@ def bench_main(argv=None) -> int:
     ap.add_argument("--repeats", type=int, default=7, help="timed steps, after 2 warm-up steps (default %(default)s)")
     ap.add_argument("--grad-shares", action="store_true",
                     help="print each term's share of the loss and of the trunk's gradient norm (over --repeats batches)")  # fmt: skip
+    ap.add_argument("--clip-effect", action="store_true",
+                    help="compare --repeats AdamW steps clipped, unclipped and with a steady factor (train.clip_effect)")  # fmt: skip
     ap.add_argument("--checkpoint", default=None, help="start from this model's weights (e.g. the shipped one)")
     a = ap.parse_args(argv)
     from .devices import describe, peak_memory_bytes, reset_peak_memory, resolve_device, timer
@@ -1003,6 +1060,21 @@ def bench_main(argv=None) -> int:
           + f"; device {describe(device)}, splat backend {tc.splat_backend}")  # fmt: skip
     if a.grad_shares:
         print(format_grad_shares(grad_shares(model, data, tc, range(a.repeats))))
+        return 0
+    if a.clip_effect:
+        r = clip_effect(model, data, tc, a.repeats)
+        print(
+            f"clip factor min(1, {tc.grad_clip} / norm) over {a.repeats} steps: mean {r['factor_mean']:.3f}, "
+            f"std {r['factor_std']:.3f}, range {r['factor_min']:.3f}-{r['factor_max']:.3f}"
+        )
+        for name, what in (("clipped", "clipped"), ("steady", f"a steady factor {r['factor_mean']:.3f}"),
+                           ("other_batches", "unclipped, other batches (the yardstick)")):  # fmt: skip
+            x = r[name]
+            print(
+                f"  weight change, {what:<42} vs unclipped: relative difference {x['rel_diff']:.3f}, "
+                f"cosine {x['cosine']:.3f}"
+            )
+        print(f"  length of the clipped run's weight change / the unclipped one's: {r['length']:.3f}")
         return 0
     totals, phases = [], []
     for i in range(a.repeats + 2):

@@ -4,6 +4,7 @@ Every check compares against an independent computation: the closed-form schedul
 one `rasterize` call per (sample, view), and an uninterrupted run for --resume.
 """
 
+import copy
 import math
 from dataclasses import replace
 
@@ -21,18 +22,21 @@ from legau_min.train import (
     SHARED_TRUNK,
     TrainConfig,
     TrainData,
+    clip_effect,
     clip_gradients,
     export_model,
     grad_shares,
     load_checkpoint,
     loss_terms,
     lr_at,
+    make_optimizer,
     read_checkpoint,
     read_log,
     render_gaussians,
     save_checkpoint,
     step_choices,
     train,
+    train_step,
 )
 
 torch.set_num_threads(1)
@@ -376,6 +380,24 @@ def test_grad_shares_equal_per_term_backward(tmp_path, enc, data):
         assert r["grad"][name] == pytest.approx(want, rel=1e-6)
         assert r["loss"][name] == pytest.approx(factor * float(t[name].detach()), rel=1e-6)
     assert all(p.grad is None for p in model.parameters())  # it measures; it leaves no gradient behind
+
+
+def test_clip_effect_against_adams_first_step(tmp_path, enc, data):
+    """bench-train --clip-effect: a clip that never bites changes nothing (exactly); and AdamW's first step is
+    lr g / (|g| + eps) per entry, so a gradient scaled by any factor, clipped or steady, takes (nearly) the same
+    first step, while other batches take another."""
+    torch.manual_seed(0)
+    model = LEGAU(Config.tiny(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    before = [p.detach().clone() for p in model.parameters()]
+    never = clip_effect(model, data, tiny_tc(tmp_path, grad_clip=1e9), steps=2)
+    assert never["factor_mean"] == 1.0 and never["clipped"]["rel_diff"] == 0.0 and never["length"] == 1.0
+    twin, one = copy.deepcopy(model), tiny_tc(tmp_path, clip_per_branch=False)
+    norm = train_step(twin, make_optimizer(twin, one), data, 0, one)["grad_norm"]
+    bites = clip_effect(model, data, replace(one, grad_clip=0.3 * norm), steps=1)
+    assert bites["factor_mean"] == pytest.approx(0.3, rel=1e-3)  # the clip scaled the gradient by 0.3...
+    assert bites["clipped"]["rel_diff"] < 0.02 and bites["steady"]["rel_diff"] < 0.02  # ...not Adam's first step
+    assert bites["other_batches"]["rel_diff"] > 0.2
+    assert all(torch.equal(p, q) for p, q in zip(model.parameters(), before))  # the model is left as it was
 
 
 def test_export_embeds_the_training_log(tmp_path, data):
