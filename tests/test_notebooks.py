@@ -1,6 +1,8 @@
-"""The notebooks' stored figures are readable: every image/png output is at least 700 px wide (issue 11).
+"""The notebooks' stored figures are readable: every image/png output is at least 700 px wide and stored at
+100 dpi or more.
 
-Reads the PNG header of each stored output (the width is bytes 16-20, big-endian, of the IHDR chunk); it does not
+Reads the PNG chunks of each stored output (the width is bytes 16-20, big-endian, of the IHDR chunk; the
+resolution is the pHYs chunk's pixels per metre, which matplotlib writes from the figure's dpi); it does not
 execute the notebooks (nbval does that)."""
 
 import base64
@@ -12,6 +14,7 @@ import pytest
 
 NOTEBOOKS = sorted((Path(__file__).resolve().parent.parent / "notebooks").glob("*.ipynb"))
 MIN_WIDTH = 700
+MIN_DPI = 100
 
 
 def png_sizes(path: Path) -> list[tuple[int, int, int]]:
@@ -38,3 +41,31 @@ def test_every_stored_figure_is_at_least_700_px_wide(path):
     assert sizes, f"{path.name} stores no figure: execute it with its outputs (see the README)"
     narrow = [(i, w, h) for i, w, h in sizes if w < MIN_WIDTH]
     assert not narrow, f"{path.name}: figures narrower than {MIN_WIDTH} px (cell, width, height): {narrow}"
+
+
+def png_dpis(path: Path) -> list[tuple[int, float]]:
+    """(cell index, dots per inch from the pHYs chunk, or 0 when there is none) of every stored image/png output."""
+    out = []
+    for i, cell in enumerate(json.loads(path.read_text())["cells"]):
+        for o in cell.get("outputs", []):
+            data = o.get("data", {}).get("image/png")
+            if data is None:
+                continue
+            png, pos, dpi = base64.b64decode("".join(data)), 8, 0.0
+            while pos + 8 <= len(png):
+                length, kind = struct.unpack(">I4s", png[pos : pos + 8])
+                if kind == b"pHYs":
+                    ppu_x, _, unit = struct.unpack(">IIB", png[pos + 8 : pos + 17])
+                    dpi = ppu_x * 0.0254 if unit == 1 else 0.0  # unit 1: pixels per metre
+                    break
+                if kind == b"IDAT":
+                    break
+                pos += 12 + length  # length, type, data, CRC
+            out.append((i, dpi))
+    return out
+
+
+@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.name)
+def test_every_stored_figure_is_stored_at_100_dpi_or_more(path):
+    low = [(i, round(d)) for i, d in png_dpis(path) if d < MIN_DPI - 0.5]
+    assert not low, f"{path.name}: figures below {MIN_DPI} dpi (cell, dpi): {low}; set the figure's dpi and re-execute"
