@@ -17,17 +17,21 @@ MIN_WIDTH = 700
 MIN_DPI = 100
 
 
-def png_sizes(path: Path) -> list[tuple[int, int, int]]:
-    """(cell index, width, height) of every stored image/png output of the notebook at path."""
-    sizes = []
+def stored_pngs(path: Path):
+    """(cell index, the PNG's bytes) of every stored image/png output of the notebook at path."""
     for i, cell in enumerate(json.loads(path.read_text())["cells"]):
         for out in cell.get("outputs", []):
             data = out.get("data", {}).get("image/png")
-            if data is None:
-                continue
-            head = base64.b64decode("".join(data)[:44])  # 44 base64 characters = the first 33 bytes
-            assert head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR", f"{path.name} cell {i}: not a PNG"
-            sizes.append((i, *struct.unpack(">II", head[16:24])))
+            if data is not None:
+                yield i, base64.b64decode("".join(data))
+
+
+def png_sizes(path: Path) -> list[tuple[int, int, int]]:
+    """(cell index, width, height) of every stored image/png output of the notebook at path."""
+    sizes = []
+    for i, png in stored_pngs(path):
+        assert png[:8] == b"\x89PNG\r\n\x1a\n" and png[12:16] == b"IHDR", f"{path.name} cell {i}: not a PNG"
+        sizes.append((i, *struct.unpack(">II", png[16:24])))
     return sizes
 
 
@@ -46,22 +50,18 @@ def test_every_stored_figure_is_at_least_700_px_wide(path):
 def png_dpis(path: Path) -> list[tuple[int, float]]:
     """(cell index, dots per inch from the pHYs chunk, or 0 when there is none) of every stored image/png output."""
     out = []
-    for i, cell in enumerate(json.loads(path.read_text())["cells"]):
-        for o in cell.get("outputs", []):
-            data = o.get("data", {}).get("image/png")
-            if data is None:
-                continue
-            png, pos, dpi = base64.b64decode("".join(data)), 8, 0.0
-            while pos + 8 <= len(png):
-                length, kind = struct.unpack(">I4s", png[pos : pos + 8])
-                if kind == b"pHYs":
-                    ppu_x, _, unit = struct.unpack(">IIB", png[pos + 8 : pos + 17])
-                    dpi = ppu_x * 0.0254 if unit == 1 else 0.0  # unit 1: pixels per metre
-                    break
-                if kind == b"IDAT":
-                    break
-                pos += 12 + length  # length, type, data, CRC
-            out.append((i, dpi))
+    for i, png in stored_pngs(path):
+        pos, dpi = 8, 0.0
+        while pos + 8 <= len(png):  # chunks: length, type, data, CRC; pHYs comes before the image data
+            length, kind = struct.unpack(">I4s", png[pos : pos + 8])
+            if kind == b"pHYs":
+                ppu_x, _, unit = struct.unpack(">IIB", png[pos + 8 : pos + 17])
+                dpi = ppu_x * 0.0254 if unit == 1 else 0.0  # unit 1: pixels per metre
+                break
+            if kind == b"IDAT":
+                break
+            pos += 12 + length
+        out.append((i, dpi))
     return out
 
 
