@@ -5,8 +5,10 @@ Reading order (nanoGPT's train.py, with a real command line):
     2. checkpoints              in checkpoints.py (save atomically, load with clear errors); re-exported here
     3. TrainData                the dataset plus the frozen encoder's cached image features and feature targets
     4. the step                 the NOCS and pose losses on the whole batch, the field's losses on a subset
-    5. train                    AdamW, warm-up + cosine, clipping, progress bar, JSON-lines log, validation,
-                                last/best checkpoints, Ctrl-C saves, exact --resume, the curves PNG
+    5. train                    the loop: data, model and AdamW (warm-up + cosine, clipping), the steps,
+                                validation, save; its machinery (the run folder and its lock, exact --resume,
+                                the JSON-lines log and progress bar, the time budget, Ctrl-C and SIGTERM, DDP
+                                wrapping, last/best checkpoints, the curves PNG, --export) is runs.py
     6. bench-train              the step time and what dominates it
 
 Choices the paper leaves open (or that a CPU forces), decided here:
@@ -42,13 +44,10 @@ Choices the paper leaves open (or that a CPU forces), decided here:
 
 from __future__ import annotations
 
-import contextlib
 import hashlib
 import json
 import math
 import os
-import signal
-import sys
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -56,7 +55,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from . import distributed
+from . import distributed, runs
 from .checkpoints import (  # noqa: F401 (re-exported: train.load_checkpoint and friends keep working)
     CKPT_FORMAT,
     CKPT_VERSION,
@@ -67,8 +66,8 @@ from .checkpoints import (  # noqa: F401 (re-exported: train.load_checkpoint and
 )
 from .data import SAMPLES_DIR, LegauDataset
 from .devices import add_device_arg, module_device
-from .errors import ArgumentParser, BadFile, BadInput, MissingFile, UserError, check_int
-from .files import atomic_write, check_writable_dir, check_writable_file, folder_lock
+from .errors import ArgumentParser, BadFile, BadInput, check_int
+from .files import atomic_write, check_writable_dir, check_writable_file
 from .losses import (
     FIELD_TERMS,
     LossWeights,
@@ -84,6 +83,14 @@ from .losses import (
     total_loss,
 )
 from .model import LEGAU, Config, scale_grad
+from .runs import (  # noqa: F401 (re-exported: train.read_log, train.export_model and friends keep working)
+    RUN_FILES,
+    claim_run_folder,
+    export_model,
+    plot_training_curves,
+    read_log,
+    val_score,
+)
 from .splat import drop_transparent
 from .splat_gsplat import BACKENDS, check_backend
 
@@ -486,117 +493,12 @@ def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings:
 # --------------------------------------------------------------------------------------------------
 
 
-_NOT_SHOWN = ("lr", "grad_norm", "grad_norm_field")  # log fields the progress bar leaves out
-
-
-def val_score(m: dict) -> float:
-    """The number best.pt maximises: the mean of 5deg2cm, 10deg5cm and IoU75 (head pose, held-out)."""
-    return float(np.mean([m["5deg2cm"], m["10deg5cm"], m["IoU75"]]))
-
-
-def _append_jsonl(path: Path, rec: dict) -> None:
-    with open(path, "a") as f:
-        f.write(json.dumps(rec) + "\n")
-
-
-def read_log(path) -> list[dict]:
-    """The records of a run's log.jsonl (a half-written last line, from a kill, is skipped)."""
-    out = []
-    p = Path(path)
-    if p.exists():
-        for line in p.read_text().splitlines():
-            try:
-                out.append(json.loads(line))
-            except json.JSONDecodeError:
-                pass
-    return out
-
-
-def plot_training_curves(log: list[dict], path) -> None:
-    """Loss terms (log scale) and validation metrics against the step, written atomically to `path` (PNG).
-
-    Drawn on a bare `matplotlib.figure.Figure`: no pyplot, no backend switch, so training inside a notebook leaves
-    the notebook's own figures alone.
-    """
-    from matplotlib.figure import Figure
-
-    train = [r for r in log if r.get("kind") == "train"]
-    val = [r for r in log if r.get("kind") == "val"]
-    fig = Figure(figsize=(9, 3.2))
-    axes = fig.subplots(1, 2)
-    if train:
-        steps = [r["step"] for r in train]
-        for k in ["total", "nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask"]:
-            if k in train[0]:
-                axes[0].plot(steps, [r[k] for r in train], label=k, lw=1)
-        axes[0].set_yscale("log")
-        axes[0].legend(fontsize=6, ncol=2)
-    axes[0].set_xlabel("step")
-    axes[0].set_title("training losses", fontsize=9)
-    if val:
-        steps = [r["step"] for r in val]
-        for k in ["5deg2cm", "10deg5cm", "IoU75", "IoU50"]:
-            axes[1].plot(steps, [r["metrics"][k] for r in val], marker="o", ms=3, label=k)
-        axes[1].set_ylim(0, 1)
-        axes[1].legend(fontsize=7)
-    axes[1].set_xlabel("step")
-    axes[1].set_title("held-out validation (head pose)", fontsize=9)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_write(path) as f:
-        fig.savefig(f, format="png", dpi=80)
-
-
 def validate(model: LEGAU, data: TrainData, n: int) -> dict:
     """Head-pose metrics (pose_metrics keys) on n evenly spaced samples of the held-out split."""
     from .evaluate import evaluate_indices
 
     idx = np.unique(np.linspace(0, len(data) - 1, min(n, len(data))).round().astype(np.int64))
     return evaluate_indices(model, data.ds, idx, pose_from="head", features=data.feats)["overall"]
-
-
-def _silent(*args, **kw) -> None:
-    """The `log` of ranks other than 0."""
-
-
-class _Interrupt:
-    """Turns SIGTERM into KeyboardInterrupt while training, so `kill PID` saves a checkpoint like Ctrl-C."""
-
-    def __enter__(self):
-        self.old = signal.getsignal(signal.SIGTERM)
-        try:
-            signal.signal(signal.SIGTERM, self._raise)
-        except ValueError:  # not the main thread
-            self.old = None
-        return self
-
-    @staticmethod
-    def _raise(signum, frame):
-        raise KeyboardInterrupt
-
-    def __exit__(self, *exc):
-        if self.old is not None:
-            signal.signal(signal.SIGTERM, self.old)
-        return False
-
-
-RUN_FILES = ("last.pt", "best.pt", "log.jsonl", "curves.png")
-"""What a run writes into its folder: a folder holding any of them holds a run."""
-
-
-def claim_run_folder(out: Path, resume: bool, overwrite: bool) -> None:
-    """Make `out` ready for a new run: refuse (UserError) if it holds one, unless resuming or overwriting.
-
-    overwrite removes the old run's files first, so no stale best.pt or log survives beside the new run.
-    """
-    if resume:
-        return
-    present = [name for name in RUN_FILES if (out / name).exists()]
-    if present and not overwrite:
-        raise UserError(f"{out} already holds a run ({', '.join(present)}): continue it with --resume, replace it "
-                        "with --overwrite, or choose another --out")  # fmt: skip
-    for name in present:
-        (out / name).unlink()
 
 
 def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | None = None,
@@ -612,30 +514,20 @@ def train(tc: TrainConfig, resume: bool = False, log=print, data: TrainData | No
     KeyboardInterrupt in it stops the run like Ctrl-C (a checkpoint is saved). tc.max_minutes is the budget of
     this call (not of the run across resumes): reaching it saves, validates and returns with budget_stop True.
     Under torchrun (or in a process group the caller made) it trains with DDP (distributed.py): rank 0 alone
-    takes the lock and writes; every rank returns once rank 0 has written its files.
+    takes the lock and writes; every rank returns once rank 0 has written its files. The machinery (folder,
+    lock, log, budget, signals, checkpoints) is runs.py; the loop below is what trains.
     """
-    out = Path(tc.out)
-    with distributed.session(tc.device) as (ranks, device):
-        distributed.check_divisible(tc.batch_size, tc.render_objects, ranks.world)
-        with folder_lock(out) if ranks.main else contextlib.nullcontext():
-            if ranks.main:
-                claim_run_folder(out, resume, overwrite)
-            ranks.barrier()  # the others read the folder (--resume) only once rank 0 holds and has cleaned it
-            r = _train(tc, resume, log, data, val, callback, ranks, device)
-            ranks.barrier()
-            return r
+    with runs.hold_folder(Path(tc.out), tc.device, resume, overwrite, tc.batch_size, tc.render_objects) as (ranks, dev):
+        return _train(tc, resume, log, data, val, callback, ranks, dev)
 
 
 def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, device=None) -> dict:
-    """The body of `train`, run while rank 0 holds the folder's lock."""
-    from tqdm.auto import tqdm
-
+    """The loop: data, model and optimiser, steps, validation, save (run while rank 0 holds the folder)."""
     from .devices import describe
     from .encoder import load_feature_pca, load_image_encoder
 
     ranks, device = ranks or distributed.Ranks(), device or torch.device("cpu")
-    if not ranks.main:
-        log = _silent  # only rank 0 prints and writes
+    log = log if ranks.main else runs.silent  # only rank 0 prints and writes
     torch.set_num_threads(tc.threads)
     if ranks.enabled:
         log(f"ddp: world size {ranks.world}, backend {ranks.backend}, device {describe(device)}; batch "
@@ -643,152 +535,48 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, 
     else:
         log(f"device: {describe(device)}")
     check_backend(tc.splat_backend, device)
-    out = Path(tc.out)
-    out.mkdir(parents=True, exist_ok=True)
-    last, best, log_path = out / "last.pt", out / "best.pt", out / "log.jsonl"
+
+    # data: the training split and (rank 0) the held-out one, with the frozen encoder's cached features
     encoder, pca = load_image_encoder(tc.encoder), load_feature_pca(tc.encoder)
     cfg = tc.model_config(feature_dim=pca.out_dim)
     if cfg.semantic_features and cfg.feature_dim != pca.out_dim:
         raise ValueError(f"model feature_dim {cfg.feature_dim} != the encoder PCA's {pca.out_dim} components")
+    run = runs.Run(tc, ranks, log, None, validate, warmup_steps(tc))  # the folder's log, budget, checkpoints
     t_data = time.perf_counter()
     if data is None:  # rank 0 writes the caches, the others then read them
         data = ranks.rank0_first(lambda: TrainData(tc.data, "train", encoder, pca, cache=tc.cache))
     if val is None and ranks.main and tc.val_samples > 0 and (Path(tc.data) / "val").is_dir():
         val = TrainData(tc.data, "val", encoder, pca, cache=tc.cache)  # validation runs on rank 0 only
+    run.val = val
     log(f"data: {len(data)} training samples, {len(val) if val else 0} held-out ({time.perf_counter() - t_data:.1f} s)")
 
+    # model and optimiser: fresh, or exactly as last.pt left them
     torch.manual_seed(tc.seed)
     model = LEGAU(cfg, image_encoder=encoder).to(device)
     opt = make_optimizer(model, tc)
-    start, elapsed, best_score = 0, 0.0, -1.0
     if resume:
-        if not last.exists():
-            if log_path.exists():  # killed before its first checkpoint: nothing to continue from
-                raise MissingFile(f"--resume: {out} holds a run that stopped before its first checkpoint (step "
-                                  f"{tc.ckpt_every}), so there is nothing to continue; start it again with --overwrite")  # fmt: skip
-            raise MissingFile(f"--resume: no {last} to resume from; drop --resume to start a new run")
-        model, blob = load_checkpoint(last, expect_config=cfg)
-        theirs = (blob.get("train_config") or {}).get("data")
-        if theirs is not None and Path(theirs).resolve() != Path(tc.data).resolve():
-            raise BadInput(f"--resume: {last} was trained on --data {theirs}, not {tc.data}; resume with its own "
-                           "--data, or start a new run in another --out")  # fmt: skip
-        model = model.to(device)
-        opt = make_optimizer(model, tc)
-        if blob.get("optimizer") is None:
-            raise BadFile(f"{last} has no optimiser state (an exported model?): cannot resume exactly")
-        opt.load_state_dict(blob["optimizer"])  # the state moves to the parameters' device
-        start, elapsed, best_score = blob["step"], blob.get("elapsed_s", 0.0), blob.get("best_score", -1.0)
-        if ranks.main:
-            kept = [r for r in read_log(log_path) if r.get("step", 0) <= start]
-            with atomic_write(log_path, "w") as f:
-                f.write("".join(json.dumps(r) + "\n" for r in kept))
-        log(f"resumed {last} at step {start}")
-    elif log_path.exists() and ranks.main:
-        log_path.unlink()
-    # DDP's reducer waits for every trainable parameter's gradient; without rendered losses the Gaussian
-    # decoder gets none, so under DDP it is frozen (distributed.wrap), as one process leaves it
-    net = distributed.wrap(
-        model, ranks, device, unused=FIELD_MODULES if field_count(tc, tc.batch_size, tc.render_objects) == 0 else ()
+        model, opt = run.resume(cfg, device, lambda m: make_optimizer(m, tc))
+    else:
+        run.start(model, opt)
+    net = run.wrap(
+        model, device, frozen=FIELD_MODULES if field_count(tc, tc.batch_size, tc.render_objects) == 0 else ()
     )
     log(f"model {tc.config}: {model.num_params() / 1e6:.3f} M trainable parameters; {tc.threads} thread(s)")
     model.train()
 
-    def save(path, step):
-        if ranks.main:  # the bare model: its keys carry no DDP "module." prefix
-            save_checkpoint(path, model, step, tc, optimizer=opt, elapsed_s=elapsed, best_score=best_score)
-
-    def run_val(step):
-        nonlocal best_score
-        if val is None or tc.val_samples <= 0:
-            return None
-        model.eval()
-        m = validate(model, val, tc.val_samples)
-        model.train()
-        _append_jsonl(log_path, {"kind": "val", "step": step, "metrics": m})
-        log(f"step {step}: val 5deg2cm {m['5deg2cm']:.3f} 10deg5cm {m['10deg5cm']:.3f} IoU75 {m['IoU75']:.3f}")
-        if val_score(m) > best_score:
-            best_score = val_score(m)
-            save(best, step)
-        return m
-
-    step, interrupted, budget_stop, m, warned_at, ever_opaque = start, False, False, None, [], False
-    session = 0.0  # training seconds of this call: what --max-minutes limits (elapsed also counts earlier calls)
-    bar = tqdm(total=tc.steps, initial=start, disable=not (tc.progress and ranks.main), dynamic_ncols=True,
-               file=sys.stdout)  # fmt: skip
-    t_prev = time.perf_counter()
-    # one process: SIGTERM raises KeyboardInterrupt at once; under DDP a signal only sets a flag that the ranks
-    # OR together after each step, so that all stop at the same step (distributed.StopSignals)
-    with distributed.StopSignals() if ranks.enabled else _Interrupt() as signals:
-        try:
-            while step < tc.steps:
-                res = train_step(net, opt, data, step, tc)
-                step += 1
-                now = time.perf_counter()
-                elapsed += now - t_prev
-                session += now - t_prev
-                t_prev = now
-                if (step % tc.log_every == 0 or step == tc.steps) and ranks.main:
-                    _append_jsonl(log_path, {"kind": "train", "step": step, "elapsed_s": round(elapsed, 2), **res})
-                    bar.set_postfix({k: f"{v:.3g}" for k, v in res.items() if k not in _NOT_SHOWN}, refresh=False)
-                bar.update(1)
-                ever_opaque = ever_opaque or res["opaque_min"] > 0
-                # the field starts transparent (opacity 0.1): an empty field is a collapse once it had opaque
-                # Gaussians, or when none has appeared 50 steps after the warm-up
-                collapsed = res["opaque_min"] == 0 and (ever_opaque or step >= warmup_steps(tc) + 50)
-                if collapsed and (not warned_at or step - warned_at[-1] >= 100):
-                    warned_at.append(step)
-                    msg = (f"warning: step {step}: a sample of the batch has no Gaussian with opacity >= 0.5: the field "
-                           "is collapsing (check LossWeights.mask and the learning rate)")  # fmt: skip
-                    log(msg)
-                    if ranks.main:
-                        _append_jsonl(log_path, {"kind": "warning", "step": step, "message": msg})
-                if callback is not None:
-                    callback(step, res)
-                over_budget = bool(tc.max_minutes and session > 60 * tc.max_minutes and step < tc.steps)
-                if ranks.enabled:  # every rank takes the same decision at the same step
-                    signalled, over_budget = ranks.any(signals.requested, over_budget)
-                    if signalled:
-                        raise KeyboardInterrupt
-                if over_budget:
-                    budget_stop = True  # not an interruption: save, validate and export as at the end
-                    break
-                if step % tc.ckpt_every == 0:
-                    save(last, step)
-                if tc.val_every and step % tc.val_every == 0 and step < tc.steps:
-                    m = run_val(step)
-                    t_prev = time.perf_counter()  # validation time is not training time
-        except KeyboardInterrupt:
-            interrupted = True
-            log(f"\ninterrupted at step {step}: saving {last}")
-    bar.close()
-    if budget_stop:
-        log(f"\nstopped at the time budget ({tc.max_minutes} min of this call) at step {step} of {tc.steps}; "
-            "--resume continues")  # fmt: skip
-    save(last, step)
-    if not interrupted:
-        m = run_val(step)
-    if ranks.main:
-        plot_training_curves(read_log(log_path), out / "curves.png")
-    what = "interrupted" if interrupted else "stopped at the time budget" if budget_stop else "done"
-    log(f"{what}: step {step}, {elapsed:.0f} s of training; wrote {last}, {out / 'curves.png'}")
-    return {"step": step, "elapsed_s": elapsed, "last": str(last), "interrupted": interrupted,
-            "budget_stop": budget_stop, "val": m, "model": model}  # fmt: skip
-
-
-def export_model(src, dst) -> None:
-    """Copy a checkpoint without its optimiser state (what ships as data_samples/legau_small.pt).
-
-    The run's training history (the records of log.jsonl beside `src`, up to the checkpoint's step) travels
-    with it as the key "train_log", so a shipped model's curves can be redrawn without its run folder.
-    """
-    blob = read_checkpoint(src)
-    blob["optimizer"] = None
-    log = [r for r in read_log(Path(src).parent / "log.jsonl") if r.get("step", 0) <= blob["step"]]
-    blob["train_log"] = log
-    path = Path(dst)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with atomic_write(path) as f:
-        torch.save(blob, f)
+    # the loop
+    with run.signals():  # Ctrl-C or SIGTERM: stop here, save last.pt
+        while run.step < tc.steps:
+            res = train_step(net, opt, data, run.step, tc)
+            run.after_step(res)  # count, time, log line, progress bar, a warning if a field empties
+            if callback is not None:
+                callback(run.step, res)
+            if run.should_stop():  # the time budget
+                break
+            run.checkpoint()  # last.pt every ckpt_every steps
+            if tc.val_every and run.step % tc.val_every == 0 and run.step < tc.steps:
+                run.validate()  # best.pt
+    return run.finish()  # last.pt, the last validation, curves.png
 
 
 def _add_train_args(ap, d: TrainConfig, bench: bool = False):
