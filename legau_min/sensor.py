@@ -257,18 +257,22 @@ def apply_artefact(depth: np.ndarray, mask: np.ndarray, kind: str, strength: flo
     if kind == "holes":
         edge = _disk_op(mask, 3, "dilate") & ~_disk_op(mask, 3, "erode")  # 3 px either side of the silhouette
         depth[edge] = 0.0
-        inside = np.flatnonzero(mask & ~edge)
-        want = int(strength * mask.sum())
+        inner = (mask & ~edge).reshape(-1)
+        inside = np.flatnonzero(inner)
+        # the wanted fraction counts the whole mask, the blobs fall inside the edge band: a small mask may have
+        # fewer interior pixels than wanted, so the blobs stop once every interior pixel is a hole
+        want = min(int(strength * mask.sum()), len(inside))
         holes = np.zeros(mask.size, bool)
-        W = mask.shape[1]
-        while holes[inside].sum() < want and len(inside):  # 3 x 3 blobs at random mask pixels
+        W, made = mask.shape[1], 0
+        while made < want:  # 3 x 3 blobs at random interior pixels
             c = int(rng.choice(inside))
             r, q = divmod(c, W)
             for dr in (-1, 0, 1):
                 for dq in (-1, 0, 1):
                     rr, qq = r + dr, q + dq
-                    if 0 <= rr < mask.shape[0] and 0 <= qq < W:
+                    if 0 <= rr < mask.shape[0] and 0 <= qq < W and not holes[rr * W + qq]:
                         holes[rr * W + qq] = True
+                        made += int(inner[rr * W + qq])
         depth.reshape(-1)[holes] = 0.0
         return depth, mask.copy()
     raise ValueError(f"unknown artefact {kind!r}; known: {', '.join(ARTEFACTS)}")

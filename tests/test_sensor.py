@@ -130,3 +130,14 @@ def test_a_frame_beyond_repair_gets_one_line():
         robust_point_mask(depth, mask, K, "mug")
     with pytest.raises(BadInput, match="unknown category"):
         robust_point_mask(np.full((480, 640), 0.6), mask, K, "teapot")
+
+
+def test_holes_on_a_mask_smaller_than_the_wanted_fraction_end():
+    """A crop-sized mask whose interior (the mask less its 3 px edge band) holds fewer pixels than the wanted
+    fraction of the mask: every interior pixel becomes a hole and the call returns (it used to loop for ever)."""
+    from legau_min.sensor import apply_artefact
+
+    m = np.zeros((64, 64), bool)
+    m[20:34, 20:34] = True  # 196 pixels, an 8 x 8 interior
+    out, mask = apply_artefact(np.where(m, 0.5, 0.0), m, "holes", 0.9, np.random.default_rng(0))
+    assert (out[m] == 0).all() and (mask == m).all()
