@@ -541,13 +541,12 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, 
     cfg = tc.model_config(feature_dim=pca.out_dim)
     if cfg.semantic_features and cfg.feature_dim != pca.out_dim:
         raise ValueError(f"model feature_dim {cfg.feature_dim} != the encoder PCA's {pca.out_dim} components")
-    run = runs.Run(tc, ranks, log, None, validate, warmup_steps(tc))  # the folder's log, budget, checkpoints
     t_data = time.perf_counter()
     if data is None:  # rank 0 writes the caches, the others then read them
         data = ranks.rank0_first(lambda: TrainData(tc.data, "train", encoder, pca, cache=tc.cache))
     if val is None and ranks.main and tc.val_samples > 0 and (Path(tc.data) / "val").is_dir():
         val = TrainData(tc.data, "val", encoder, pca, cache=tc.cache)  # validation runs on rank 0 only
-    run.val = val
+    run = runs.Run(tc, ranks, log, val, validate, warmup_steps(tc))  # the folder's log, budget, checkpoints
     log(f"data: {len(data)} training samples, {len(val) if val else 0} held-out ({time.perf_counter() - t_data:.1f} s)")
 
     # model and optimiser: fresh, or exactly as last.pt left them
