@@ -3,8 +3,9 @@ real sensors and detectors corrupt them, with the sensor filter (sensor.py) on a
 
 Frames: one object per 640 x 480 frame (NOCS CAMERA's intrinsics), at a tabletop pose 0.55-0.9 m away, standing on a
 table with a wall 10-25 cm behind it (sensor.add_background), rendered by nocs_format.render_frame. The objects are held-out
-procedural instances of every category (test shape seeds, never trained on) and three meshes this project did
-not make, built from trimesh's own primitives: a can (a cylinder), a bowl (a revolved profile) and a mug (a
+procedural instances of every category (test shape seeds, never trained on; `--split val` takes val's shape seeds
+and other poses instead, for choosing a recipe without touching the frames it is reported on) and three meshes this
+project did not make, built from trimesh's own primitives: a can (a cylinder), a bowl (a revolved profile) and a mug (a
 cylinder with a torus handle). Each frame is scored clean and under each artefact at each strength
 (sensor.apply_artefact); the truth stays exact. Errors are the benchmarks': rotation symmetry-aware (about y for
 bottle, bowl and can; the mug's handle is always visible here), translation of the box centre, size per axis.
@@ -73,8 +74,12 @@ def foreign_meshes() -> list:
     return out
 
 
-def make_frames(per_category: int = 3, foreign_poses: int = 3, seed: int = 0) -> list[dict]:
-    """The benchmark's frames: {"rgb", "depth", "ids", "K_cv", "inst"} with one instance each."""
+def make_frames(per_category: int = 3, foreign_poses: int = 3, seed: int = 0, split: str = "test") -> list[dict]:
+    """The benchmark's frames: {"rgb", "depth", "ids", "K_cv", "inst"} with one instance each.
+
+    split "test" (the reported frames) or "val" (val's shapes, other poses and backgrounds: for choosing)."""
+    if split not in ("val", "test"):
+        raise ValueError(f"unknown split {split!r}: the benchmark's frames are 'val' (for choosing) or 'test'")
     from .categories import CATEGORY_NAMES, get_category
     from .data import instance_seed
     from .geometry import intrinsics
@@ -85,8 +90,8 @@ def make_frames(per_category: int = 3, foreign_poses: int = 3, seed: int = 0) ->
 
     K_cv = intrinsics(*CAMERA_INTRINSICS)
     K = opencv_to_ours(K_cv)
-    rng = np.random.default_rng([seed, 19])
-    objects = [(make_object(c, instance_seed(j, "test")), c, f"legau_{c}_{j}") for c in CATEGORY_NAMES
+    rng = np.random.default_rng([seed, 19] if split == "test" else [seed, 19, 1])
+    objects = [(make_object(c, instance_seed(j, split)), c, f"legau_{c}_{j}") for c in CATEGORY_NAMES
                for j in range(per_category)]  # fmt: skip
     objects += [o for o in foreign_meshes() for _ in range(foreign_poses)]
     frames = []
@@ -181,6 +186,8 @@ def plot(res: dict, path) -> None:
     for ax, kind in zip(axes, kinds, strict=True):
         xs = (0,) + STRENGTHS[kind]
         for filt, colour in (("on", "C0"), ("off", "C3")):
+            if f"clean|0|{filt}" not in res["rows"]:
+                continue  # --filter on
             keys = [f"{'clean' if x == 0 else kind}|{x}|{filt}" for x in xs]
             med = [res["rows"][k]["median_trans_cm"] for k in keys]
             worst = [res["rows"][k]["max_trans_cm"] for k in keys]
@@ -210,6 +217,18 @@ def main(argv=None) -> int:
     ap.add_argument("--per-category", type=int, default=3, help="held-out instances per category (default 3)")
     ap.add_argument("--foreign-poses", type=int, default=3, help="frames of each trimesh-made mesh (default 3)")
     ap.add_argument("--seed", type=int, default=0, help="frames, artefacts and points (default 0)")
+    ap.add_argument(
+        "--split",
+        default="test",
+        choices=("test", "val"),
+        help="test: the reported frames (default); val: val's shapes and other poses, for choosing",
+    )
+    ap.add_argument(
+        "--filter",
+        default="both",
+        choices=("both", "on"),
+        help="score with the sensor filter on and off (default), or on only (half the time)",
+    )
     ap.add_argument("--out", default=None, help="write robust.json, robust.md and robust.png into this folder")
     a = ap.parse_args(argv)
     check_int(a.per_category, "--per-category", 0)
@@ -222,12 +241,13 @@ def main(argv=None) -> int:
     torch.set_num_threads(1)
     model, _ = load_checkpoint(a.checkpoint)
     t0 = time.perf_counter()
-    frames = make_frames(a.per_category, a.foreign_poses, a.seed)
-    print(f"{len(frames)} frames rendered in {time.perf_counter() - t0:.0f} s; {a.checkpoint}, 1 thread")
-    res = {"checkpoint": str(a.checkpoint), "frames": len(frames), "target": TARGET, "rows": {}, "per_frame": {}}
+    frames = make_frames(a.per_category, a.foreign_poses, a.seed, a.split)
+    print(f"{len(frames)} {a.split} frames rendered in {time.perf_counter() - t0:.0f} s; {a.checkpoint}, 1 thread")
+    res = {"checkpoint": str(a.checkpoint), "split": a.split, "frames": len(frames), "target": TARGET, "rows": {},
+           "per_frame": {}}  # fmt: skip
     for kind, strengths in STRENGTHS.items():
         for s in strengths:
-            for robust in (True, False):
+            for robust in (True, False) if a.filter == "both" else (True,):
                 key = f"{kind}|{s}|{'on' if robust else 'off'}"
                 rows = score(model, frames, kind, s, robust, a.seed)
                 res["rows"][key] = summary(rows)

@@ -141,3 +141,18 @@ def test_holes_on_a_mask_smaller_than_the_wanted_fraction_end():
     m[20:34, 20:34] = True  # 196 pixels, an 8 x 8 interior
     out, mask = apply_artefact(np.where(m, 0.5, 0.0), m, "holes", 0.9, np.random.default_rng(0))
     assert (out[m] == 0).all() and (mask == m).all()
+
+
+def test_the_val_frames_are_other_shapes_and_poses_than_the_reported_ones():
+    from legau_min.data import instance_seed
+    from legau_min.robust_bench import make_frames
+    from legau_min.shapes import make_object
+
+    val, test = make_frames(1, 0, seed=3, split="val"), make_frames(1, 0, seed=3, split="test")
+    a, b = make_object("mug", instance_seed(0, "val")), make_object("mug", instance_seed(0, "test"))
+    assert a.vertices.shape != b.vertices.shape or not np.allclose(a.vertices, b.vertices)  # the splits' own shapes
+    for v, t in zip(val, test, strict=True):
+        assert v["inst"]["category"] == t["inst"]["category"]
+        assert not np.allclose(v["inst"]["t"], t["inst"]["t"])  # the poses: another stream
+    with pytest.raises(ValueError, match="unknown split 'train'"):
+        make_frames(1, 0, split="train")
