@@ -130,6 +130,7 @@ class DataConfig:
     mask_artefacts: float = 0.0  # fraction of samples whose points come from a dilated, eroded or shifted mask
     mask_artefact_px: int = 2  # ... by 1 to this many crop pixels (a frame's 3 px is about 1.3 px of a 64 px crop)
     depth_holes: float = 0.0  # fraction of samples with depth holes (blobs over 0-20 % of the mask, and the edges)
+    hole_edge_px: int = 1  # ... the edges: every pixel within this many crop pixels of the silhouette (a frame's 3)
 
     def __post_init__(self):
         if not 0 <= self.occlusion <= 1:
@@ -137,6 +138,8 @@ class DataConfig:
         for name in ("mask_artefacts", "depth_holes"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} is a fraction of samples in [0, 1], got {getattr(self, name)}")
+        if self.hole_edge_px < 1:
+            raise ValueError(f"hole_edge_px must be >= 1 (crop pixels), got {self.hole_edge_px}")
         if self.mask_artefact_px < 1:
             raise ValueError(f"mask_artefact_px must be >= 1 (crop pixels), got {self.mask_artefact_px}")
         if self.depth_noise < 0:
@@ -213,8 +216,8 @@ def _real_mask_and_depth(depth, visible, K, R, t, size, rng, cfg: DataConfig):
     The background gets the depth of a table under the object and a wall behind it (sensor.add_background), so
     that what a bleeding mask drags in lies where it would; then, with probability cfg.mask_artefacts, the mask is
     dilated, eroded or shifted by 1..mask_artefact_px pixels (one kind, drawn), and with probability
-    cfg.depth_holes the depth loses 0-20 % of the mask's pixels in blobs and every pixel within 3 px of the
-    silhouette (sensor.apply_artefact). The ground truth stays exact: the stored mask and NOCS are the true
+    cfg.depth_holes the depth loses 0-20 % of the mask's pixels in blobs and every pixel within cfg.hole_edge_px of
+    the silhouette (sensor.apply_artefact). The ground truth stays exact: the stored mask and NOCS are the true
     visible ones, and a point on a pixel outside the true mask has no NOCS target (Batch.point_on_object).
     """
     from .sensor import add_background, apply_artefact
@@ -227,7 +230,7 @@ def _real_mask_and_depth(depth, visible, K, R, t, size, rng, cfg: DataConfig):
         kind = ("dilate", "erode", "shift")[int(rng.integers(3))]
         _, mask = apply_artefact(depth, visible, kind, int(rng.integers(1, cfg.mask_artefact_px + 1)), rng)
     if rng.uniform() < cfg.depth_holes:
-        depth, _ = apply_artefact(depth, visible, "holes", float(rng.uniform(0.0, 0.2)), rng)
+        depth, _ = apply_artefact(depth, visible, "holes", float(rng.uniform(0.0, 0.2)), rng, cfg.hole_edge_px)
     assert mask.shape == (S, S)
     return mask, depth
 
@@ -741,6 +744,8 @@ def _add_sample_args(ap):
                     help="... by 1 to this many crop pixels (default %(default)s)")  # fmt: skip
     ap.add_argument("--depth-holes", type=float, default=DataConfig.depth_holes,
                     help="training split: fraction of samples with depth holes, blobs and the edges (default %(default)s)")  # fmt: skip
+    ap.add_argument("--hole-edge-px", type=int, default=DataConfig.hole_edge_px,
+                    help="... the edges: crop pixels either side of the silhouette (default %(default)s)")  # fmt: skip
     ap.add_argument("--points", type=int, default=DataConfig.n_points, help="points per sample (default %(default)s)")
     ap.add_argument("--crop", type=int, default=DataConfig.crop, help="crop side in pixels (default %(default)s)")
     ap.add_argument("--sup-views", type=int, default=DataConfig.sup_views,
@@ -755,7 +760,7 @@ def _cfg_from_args(a) -> DataConfig:
         return DataConfig(crop=a.crop, n_points=a.points, sup_views=a.sup_views, sup_res=a.sup_res,
                           occlusion=a.occlusion, depth_noise=a.depth_noise, full_so3=a.full_so3,
                           mask_artefacts=a.mask_artefacts, mask_artefact_px=a.mask_artefact_px,
-                          depth_holes=a.depth_holes)  # fmt: skip
+                          depth_holes=a.depth_holes, hole_edge_px=a.hole_edge_px)  # fmt: skip
     except ValueError as e:
         raise BadInput(str(e)) from e
 

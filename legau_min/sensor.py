@@ -235,11 +235,13 @@ def _disk_op(mask: np.ndarray, k: int, op: str) -> np.ndarray:
     return f(np.asarray(mask, np.uint8), disk(k)) > 0
 
 
-def apply_artefact(depth: np.ndarray, mask: np.ndarray, kind: str, strength: float, rng) -> tuple:
+def apply_artefact(depth: np.ndarray, mask: np.ndarray, kind: str, strength: float, rng, edge_px: int = 3) -> tuple:
     """(depth, mask) of a frame with one artefact -> the corrupted (depth, mask); the inputs are not changed.
 
     kind in ARTEFACTS; strength: pixels for dilate/erode/shift (an integer), the fraction of mask pixels for
-    holes (edges always lost). rng: numpy Generator (the shift's direction, the holes' places).
+    holes (edges always lost: every pixel within edge_px of the silhouette, 3 for a 640 x 480 frame; a 64 px
+    training crop is about 0.43 of the frame's scale, so make-data uses 1). rng: numpy Generator (the shift's
+    direction, the holes' places).
     """
     depth, mask = np.array(depth, np.float64), np.asarray(mask, bool)
     if kind == "clean" or not strength:
@@ -255,7 +257,7 @@ def apply_artefact(depth: np.ndarray, mask: np.ndarray, kind: str, strength: flo
             mask[max(-dy, 0) : H + min(-dy, 0), max(-dx, 0) : W + min(-dx, 0)]  # fmt: skip
         return depth, out
     if kind == "holes":
-        edge = _disk_op(mask, 3, "dilate") & ~_disk_op(mask, 3, "erode")  # 3 px either side of the silhouette
+        edge = _disk_op(mask, edge_px, "dilate") & ~_disk_op(mask, edge_px, "erode")  # either side of the silhouette
         depth[edge] = 0.0
         inner = (mask & ~edge).reshape(-1)
         inside = np.flatnonzero(inner)

@@ -156,3 +156,18 @@ def test_the_val_frames_are_other_shapes_and_poses_than_the_reported_ones():
         assert not np.allclose(v["inst"]["t"], t["inst"]["t"])  # the poses: another stream
     with pytest.raises(ValueError, match="unknown split 'train'"):
         make_frames(1, 0, split="train")
+
+
+@pytest.mark.parametrize("edge_px", [1, 3])
+def test_the_holes_edge_band_is_every_pixel_within_edge_px_of_the_silhouette(edge_px):
+    """Brute force: a pixel loses its depth when some pixel of the other side (mask / not mask) lies within
+    edge_px of it (skimage's disk: Euclidean distance <= edge_px)."""
+    jj, ii = np.mgrid[0:24, 0:24]
+    mask = (jj - 11.5) ** 2 + (ii - 10.0) ** 2 < 7.3**2
+    d, m = apply_artefact(np.ones((24, 24)), mask, "holes", 1e-9, np.random.default_rng(0), edge_px=edge_px)
+    pix = np.stack([jj.ravel(), ii.ravel()], 1)
+    dist = np.hypot(*(pix[:, None] - pix[None]).transpose(2, 0, 1))
+    near = dist <= edge_px
+    lab = mask.ravel()
+    want = (near & (lab[None] != lab[:, None])).any(1).reshape(24, 24)
+    assert np.array_equal(d == 0, want) and np.array_equal(m, mask)
