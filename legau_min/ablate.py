@@ -597,6 +597,33 @@ def load_samples(path) -> dict[str, list[dict]]:
     return {arm: [by_seed[k] for k in sorted(by_seed)] for arm, by_seed in runs.items()}
 
 
+def compare(arm: list[dict], base: list[dict]) -> dict:
+    """Two recipes' per-seed sample arrays (load_samples's lists, scored on the same samples) -> {metric: {"arm",
+    "base" (per-seed scores, eval's mean over categories), "p", "s" (the two intervals of arm - base), "real"}}:
+    what a study's table says of one arm against full, for runs that no single study trained (other data)."""
+    out = {}
+    for metric in DELTA_METRICS:
+        score = [[float(np.mean([success(x, metric)[np.asarray(x["category"]) == c].mean()
+                                 for c in np.unique(x["category"])])) for x in runs] for runs in (arm, base)]  # fmt: skip
+        p = paired_bootstrap(instance_rates(arm, metric), instance_rates(base, metric))
+        sb = seed_bootstrap(arm, base, metric)
+        out[metric] = {"arm": score[0], "base": score[1], "p": p, "s": sb, "real": is_real(p, sb)}
+    return out
+
+
+def _compare_main(path: str, arm: str, base: str) -> int:
+    bundle = load_samples(path)
+    for name in (arm, base):
+        if name not in bundle:
+            raise BadInput(f"--compare: {path} holds no arm {name!r}; it holds {', '.join(sorted(bundle))}")
+    res = compare(bundle[arm], bundle[base])
+    print(f"{arm} - {base}, points; p: paired over instances, seeds pooled; s: also resampling seeds")
+    for metric, r in res.items():
+        print(f"{metric}: {arm} {' / '.join(_pct(x) for x in r['arm'])}, {base} {' / '.join(_pct(x) for x in r['base'])};"
+              f" difference {_delta(r['p'], r['s'])}")  # fmt: skip
+    return 0
+
+
 def write_outputs(study: dict, runs: Path, out: Path) -> dict:
     """OUT/NAME.json (the summary), NAME.md (its tables), NAME.png (its figure), NAME_samples.npz (bundle_samples)."""
     summary = summarise(study, runs)
@@ -880,7 +907,12 @@ def main(argv=None) -> int:
                     help="ARM/seedK=CHECKPOINT: a run already trained with exactly that job's recipe (checked) is "
                          "scored instead of trained again; repeatable")  # fmt: skip
     ap.add_argument("--overwrite", action="store_true", help="delete this study's run folders and start again")
+    ap.add_argument("--compare", nargs=3, metavar=("SAMPLES", "ARM", "BASE"), default=None,
+                    help="no training: ARM - BASE with both intervals, from a bundle of per-sample errors "
+                         "(NAME_samples.npz)")  # fmt: skip
     a = ap.parse_args(argv)
+    if a.compare:
+        return _compare_main(*a.compare)
     check_int(a.steps, "--steps", 1)
     check_int(a.batch_size, "--batch-size", 1)
     check_int(a.parallel, "--parallel", 1)

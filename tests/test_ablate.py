@@ -243,3 +243,36 @@ def test_adopt_scores_a_run_trained_with_the_jobs_recipe_and_refuses_another(tin
     a, b = read_checkpoint(run / "last.pt"), read_checkpoint(ext / "last.pt")
     assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])
     assert json.loads((run / "result.json").read_text())["step"] == 3
+
+
+def test_compare_scores_two_recipes_from_a_bundle_as_eval_and_the_bootstrap_do(tmp_path, capsys):
+    """ablate --compare: the per-seed scores are eval's (mean over categories of each category's hit rate, by
+    hand here) and the observed difference is their difference (every instance has as many samples)."""
+    from pathlib import Path
+
+    from legau_min.ablate import bundle_samples, compare, main
+
+    rng = np.random.default_rng(0)
+    cats = np.repeat(["bowl", "mug", "can"], 24)  # 3 categories x 6 instances x 4 samples
+    inst = np.repeat(np.arange(18), 4)
+    for arm, p in (("a", 0.7), ("b", 0.5)):
+        for k in (0, 1):
+            f = tmp_path / arm / f"seed{k}"
+            f.mkdir(parents=True)
+            hit = rng.uniform(size=72) < p
+            np.savez(f / "samples.npz", instance=inst, category=cats, handle_visible=np.ones(72, bool),
+                     occluded=np.zeros(72), rot_deg=np.where(hit, 1.0, 30.0), trans_cm=np.full(72, 0.5),
+                     iou=np.where(rng.uniform(size=72) < p, 0.9, 0.5))  # fmt: skip
+    bundle_samples({"seeds": {"a": [0, 1], "b": [0, 1]}}, Path(tmp_path), tmp_path / "s.npz")
+    runs = {arm: [dict(np.load(tmp_path / arm / f"seed{k}" / "samples.npz")) for k in (0, 1)] for arm in "ab"}
+    res = compare(runs["a"], runs["b"])
+    for metric, r in res.items():
+        hand = {arm: [np.mean([((x["rot_deg"] < 5) if metric != "IoU75" else (x["iou"] > 0.75))[cats == c].mean()
+                               for c in ("bowl", "mug", "can")]) for x in runs[arm]] for arm in "ab"}  # fmt: skip
+        assert np.allclose(r["arm"], hand["a"]) and np.allclose(r["base"], hand["b"])
+        assert r["p"][1] == pytest.approx(np.mean(hand["a"]) - np.mean(hand["b"]))
+        assert r["p"][0] < r["p"][1] < r["p"][2] and r["s"][0] <= r["s"][1] <= r["s"][2]
+    assert main(["--compare", str(tmp_path / "s.npz"), "a", "b"]) == 0
+    assert "IoU75: a " in capsys.readouterr().out
+    with pytest.raises(BadInput, match="holds no arm 'c'; it holds a, b"):
+        main(["--compare", str(tmp_path / "s.npz"), "c", "b"])
