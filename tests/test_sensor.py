@@ -171,3 +171,19 @@ def test_the_holes_edge_band_is_every_pixel_within_edge_px_of_the_silhouette(edg
     lab = mask.ravel()
     want = (near & (lab[None] != lab[:, None])).any(1).reshape(24, 24)
     assert np.array_equal(d == 0, want) and np.array_equal(m, mask)
+
+
+def test_every_pixel_of_an_exact_or_eroded_mask_is_the_object_and_stays():
+    """On the benchmark's 27 frames an exact or eroded mask holds only object pixels (the renderer's ids), so the
+    filter should keep all of them: a bowl seen from above shows its far inner wall a diameter behind its front
+    wall, which a depth bound tied to the front region's depth dropped (39 % of a clean trimesh bowl)."""
+    from legau_min.robust_bench import make_frames
+
+    for k, f in enumerate(make_frames(3, 3, seed=0)):
+        inst = f["inst"]
+        mask = f["ids"] == inst["instance_id"]
+        K = opencv_to_ours(f["K_cv"])
+        for px in (0, 1, 3):
+            _, m = apply_artefact(f["depth"], mask, "erode" if px else "clean", px, np.random.default_rng([0, k]))
+            keep, rep = robust_point_mask(f["depth"], m, K, inst["category"])
+            assert not (keep & ~m).any() and rep["kept"] >= 0.97 * m.sum(), (f["name"], px, rep)
