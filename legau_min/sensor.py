@@ -14,7 +14,7 @@ So a frame's mask pixels pass three rules, and the report says how many each one
 2. **edge band**: pixels within EDGE_BAND_PX of the mask's boundary are where a mask that bleeds or slips has
    its wrong pixels. The object is found inside the band first (rule 3), then grows into the band by at most
    EDGE_BAND_PX steps between 4-neighbours whose depths differ by at most DEPTH_JUMP times the median depth,
-   never beyond the interior's farthest pixel plus BEHIND jumps (`far`, rule 3):
+   never beyond the largest region's farthest pixel plus BEHIND jumps (`far`, rule 3):
    its own rim is reached, the table or wall beside the silhouette is not (a depth step separates them, and a
    ring of bled pixels cannot carry the object around its outline: the growth stops at the band's width). Of
    the rest of the band, a depth-connected region that continues the object where it touches it (median depth
@@ -26,15 +26,18 @@ So a frame's mask pixels pass three rules, and the report says how many each one
    The model was trained on whole masks, so the rim must stay: dropping it (an eroded mask) moved clean poses
    by up to 2.4 cm;
 3. **depth outlier**: inside the band, the valid pixels are split into depth-connected regions (4-neighbours,
-   the same jump); the largest is the object, and every other region joins it, largest first, only while the
-   points of the union still fit in a box no larger than the category can be (its largest diagonal, times
-   SIZE_SLACK) and its median depth lies no farther behind the largest region's nearest pixel than that
-   diagonal. A mug's handle is cut off from the body in the image by the hole it encloses, and the inside of a
-   bowl lies behind its rim, up to a diameter behind the front wall, but both belong to an object of the
-   category's size; a blob of background does not. (A bound of BEHIND jumps behind the largest region's farthest
-   pixel instead drops the far inner wall of a bowl seen from above: 39 % of a clean trimesh bowl's mask in
-   bench-robust, 40 % of another's eroded by 1 px.) BEHIND jumps behind the farthest pixel of this interior is
-   then `far`, which the band's rules use.
+   the same jump); the largest is the object, and every other region joins it, largest first, while the points
+   of the union still fit in a box no larger than the category can be (its largest diagonal, times SIZE_SLACK)
+   and the region lies (its median) no more than BEHIND jumps behind the largest region's farthest pixel (`far`:
+   the wall is 10 cm or more behind an object). A region of at least DEEP_MIN of the interior may lie deeper, up
+   to that diagonal behind the largest region's nearest pixel: a surface of the object's own, such as the far
+   inner wall of a bowl seen from above, a diameter behind its front wall (with `far` alone, 39 % of a clean
+   trimesh bowl's mask in bench-robust was dropped, 40 % of another's eroded by 1 px). Small regions may not: a
+   dilation's disk and the band's do not nest exactly, and one wall pixel left in the interior, joined, widened
+   the box enough to let the wall beside a bottle in (3.9 cm of error on a mask dilated by 3 px). Nor may any
+   region of a thin object, whose bled pixels are among its regions. A mug's handle is cut off from the body in
+   the image by the hole it encloses, and the inside of a cup lies behind its rim, but both belong to an object
+   of the mug's size; a blob of background does not.
    (For a thin or tiny object, whose band would hold most of it, the band is not treated apart.)
 
 The thresholds were measured on rendered frames with a table and a wall (`bench-robust`;
@@ -54,6 +57,7 @@ EDGE_KEEP_MIN = 0.3  # the band is not treated apart when the interior holds few
 DEPTH_JUMP = 0.03  # neighbours whose depths differ by more than 3 % of the median depth are not connected
 BEHIND = 3  # ... nor is a band pixel more than 3 jumps behind the object's interior part of it
 SIZE_SLACK = 1.15  # a region joins the object while the union's box diagonal <= this x the category's largest
+DEEP_MIN = 0.05  # ... and a region beyond BEHIND jumps only if it holds this share of the interior (a surface)
 
 
 def _interior(mask: np.ndarray, band: int) -> np.ndarray:
@@ -120,7 +124,8 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
     m, d, v = mask[r0:r1, c0:c1], depth[r0:r1, c0:c1], valid[r0:r1, c0:c1]
     band = v & ~_interior(m, EDGE_BAND_PX)
     inner = v & ~band
-    if inner.sum() < max(MIN_POINTS, EDGE_KEEP_MIN * n_valid):  # a thin or tiny object: its rim is most of it
+    thin = inner.sum() < max(MIN_POINTS, EDGE_KEEP_MIN * n_valid)
+    if thin:  # a thin or tiny object: its rim is most of it
         inner, band = v, np.zeros_like(v)
     jump = DEPTH_JUMP * float(np.median(d[v]))
     jj, ii = np.mgrid[r0:r1, c0:c1]
@@ -140,18 +145,20 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
     ids, counts = np.unique(lab[inner], return_counts=True)
     order = ids[np.argsort(-counts, kind="stable")]
     obj = lab == order[0]
-    deep = float(d[obj].min()) + limit  # no part of an object of the category lies farther behind its front
+    far = float(d[obj].max()) + BEHIND * jump  # nothing of the object is seen this far behind its largest region
+    deep = float(d[obj].min()) + limit  # ... except a surface of its own, no farther behind its front than its size
     lo, hi = xyz[obj].min(0), xyz[obj].max(0)
     n_far = 0
     for i in order[1:]:
         sel = lab == i
-        box = join(sel, lo, hi) if float(np.median(d[sel])) <= deep else None
+        z = float(np.median(d[sel]))
+        own = not thin and sel.sum() >= DEEP_MIN * inner.sum()  # a surface, not pixels a bleed left in the interior
+        box = join(sel, lo, hi) if z <= far or (own and z <= deep) else None
         if box is None:
             n_far += int(sel.sum())  # the union would be larger than any object of the category
             continue
         obj |= sel
         lo, hi = box
-    far = float(d[obj].max()) + BEHIND * jump  # nothing of the object is seen this far behind its interior
     # its rim: band pixels reached from it in at most EDGE_BAND_PX depth-continuous steps, none behind `far`
     for _ in range(EDGE_BAND_PX):
         grow = np.zeros_like(obj)

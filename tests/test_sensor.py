@@ -173,10 +173,11 @@ def test_the_holes_edge_band_is_every_pixel_within_edge_px_of_the_silhouette(edg
     assert np.array_equal(d == 0, want) and np.array_equal(m, mask)
 
 
-def test_every_pixel_of_an_exact_or_eroded_mask_is_the_object_and_stays():
+def test_on_the_benchmarks_frames_the_object_stays_and_the_wall_goes():
     """On the benchmark's 27 frames an exact or eroded mask holds only object pixels (the renderer's ids), so the
     filter should keep all of them: a bowl seen from above shows its far inner wall a diameter behind its front
-    wall, which a depth bound tied to the front region's depth dropped (39 % of a clean trimesh bowl)."""
+    wall, which a depth bound tied to the front region's depth dropped (39 % of a clean trimesh bowl). A mask
+    dilated by 3 px must still lose every pixel on the wall or the table behind (a thin bottle's too)."""
     from legau_min.robust_bench import make_frames
 
     for k, f in enumerate(make_frames(3, 3, seed=0)):
@@ -187,3 +188,8 @@ def test_every_pixel_of_an_exact_or_eroded_mask_is_the_object_and_stays():
             _, m = apply_artefact(f["depth"], mask, "erode" if px else "clean", px, np.random.default_rng([0, k]))
             keep, rep = robust_point_mask(f["depth"], m, K, inst["category"])
             assert not (keep & ~m).any() and rep["kept"] >= 0.97 * m.sum(), (f["name"], px, rep)
+        _, m = apply_artefact(f["depth"], mask, "dilate", 3, np.random.default_rng([0, k]))
+        keep, _ = robust_point_mask(f["depth"], m, K, inst["category"])
+        behind = m & ~mask & (f["depth"] > f["depth"][mask].max() + 0.05)
+        # at most a stray pixel (the trimesh mug keeps 1, next to its handle): 11 wall pixels moved a pose by 3.5 cm
+        assert (keep & behind).sum() <= 2 and (keep & mask).sum() >= 0.97 * mask.sum(), f["name"]
