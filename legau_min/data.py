@@ -126,7 +126,8 @@ class DataConfig:
     diag: float | None = None  # a fixed metric bounding-box diagonal (metres) instead of the category's range
     min_visible: int = 40  # fewest visible pixels a sample may have (else the pose is redrawn)
     handle_min_pixels: int = 3  # a mug's handle counts as visible with at least this many visible pixels
-    # --- real masks and depth, for the training split only (make_dataset leaves val and test exact) ---
+    # --- real masks and depth, for the training split only (make_dataset leaves val and test exact); off in the
+    # shipped recipe: on val they cost IoU75 and did not add robust frames (data_samples/results/real_frames.md) ---
     mask_artefacts: float = 0.0  # fraction of samples whose points come from a dilated, eroded or shifted mask
     mask_artefact_px: int = 2  # ... by 1 to this many crop pixels (a frame's 3 px is about 1.3 px of a 64 px crop)
     depth_holes: float = 0.0  # fraction of samples with depth holes (blobs over 0-20 % of the mask, and the edges)
