@@ -55,7 +55,7 @@ MIN_POINTS = 16  # fewest frame pixels of the mask with a valid depth, after fil
 EDGE_BAND_PX = 4  # frame pixels within this distance of the mask's boundary form its edge band
 EDGE_KEEP_MIN = 0.3  # the band is not treated apart when the interior holds fewer than this share of the pixels
 DEPTH_JUMP = 0.03  # neighbours whose depths differ by more than 3 % of the median depth are not connected
-BEHIND = 3  # ... nor is a band pixel more than 3 jumps behind the object's interior part of it
+BEHIND = 3  # ... nor is anything more than 3 jumps behind the object's largest region (but see DEEP_MIN)
 SIZE_SLACK = 1.15  # a region joins the object while the union's box diagonal <= this x the category's largest
 DEEP_MIN = 0.05  # ... and a region beyond BEHIND jumps only if it holds this share of the interior (a surface)
 
