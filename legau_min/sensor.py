@@ -8,7 +8,7 @@ away; the translation is a residual around the points' centroid and the pose hea
 those few far points moved the translation by 3-7 cm and doubled a can's size, silently. The training crops
 have exact masks, so the network never learned to ignore them.
 
-So a frame's mask pixels pass three rules, and the report says how many each one dropped:
+So a frame's mask pixels pass four rules, and the report says how many each one dropped:
 
 1. **invalid depth**: 0, negative, NaN or inf (no measurement);
 2. **edge band**: pixels within EDGE_BAND_PX of the mask's boundary are where a mask that bleeds or slips has
@@ -39,6 +39,15 @@ So a frame's mask pixels pass three rules, and the report says how many each one
    the image by the hole it encloses, and the inside of a cup lies behind its rim, but both belong to an object
    of the mug's size; a blob of background does not.
    (For a thin or tiny object, whose band would hold most of it, the band is not treated apart.)
+4. **support plane**: what rules 2 and 3 keep of the band includes the table where the object stands on it: those
+   pixels lie at the object's own depth, and a mask dilated by 3 px inflated sizes by 21-30 % with them. The
+   valid frame pixels in a ring RING_PX outside the mask (beyond any bleed or slip the filter allows for) are the
+   background beside the object; RANSAC (PLANE_TRIALS fixed-seed trials) fits up to two planes to them, each
+   holding at least PLANE_MIN of the ring (the table, the wall), and a band pixel within PLANE_TOL times the
+   median depth of one (2 mm at 0.7 m) is dropped. The object's own rim at the contact line lies within that of
+   the table too and goes with it; an eroded mask loses a millimetre-thin strip. PLANE_TOL was chosen on val's
+   frames (`bench-robust --split val`): 0.003 and 0.0075 both raised the frames meeting the bar from 262 to 278
+   of 300, and 0.0075 lost a clean frame.
 
 The thresholds were measured on rendered frames with a table and a wall (`bench-robust`;
 data_samples/results/robust.md).
@@ -58,6 +67,10 @@ DEPTH_JUMP = 0.03  # neighbours whose depths differ by more than 3 % of the medi
 BEHIND = 3  # ... nor is anything more than 3 jumps behind the object's largest region (but see DEEP_MIN)
 SIZE_SLACK = 1.15  # a region joins the object while the union's box diagonal <= this x the category's largest
 DEEP_MIN = 0.05  # ... and a region beyond BEHIND jumps only if it holds this share of the interior (a surface)
+RING_PX = (EDGE_BAND_PX + 2, EDGE_BAND_PX + 10)  # the background ring: frame pixels this far outside the mask
+PLANE_TOL = 0.003  # a band pixel this close to a background plane (times the median depth) is the table or wall
+PLANE_MIN = 0.3  # a plane counts when it holds this share of the ring's pixels
+PLANE_TRIALS = 200  # RANSAC trials per plane (seeded: the filter is deterministic)
 
 
 def _interior(mask: np.ndarray, band: int) -> np.ndarray:
@@ -95,15 +108,63 @@ def depth_regions(depth: np.ndarray, sel: np.ndarray, jump: float) -> np.ndarray
     return np.where(sel, lab, -1)
 
 
+def fit_plane(P: np.ndarray, tol: float, trials: int = PLANE_TRIALS, seed: int = 0):
+    """RANSAC: points P (N, 3) -> (unit normal n (3,), offset c, inliers (N,) bool) of the plane n . x = c that
+    holds the most points within `tol`, over `trials` planes through 3 random points; None if no trial spans a
+    plane. The inliers are those of the best trial (no refit: the tolerance is what decides)."""
+    rng = np.random.default_rng(seed)
+    a, b, c = (P[rng.integers(0, len(P), trials)] for _ in range(3))
+    nrm = np.cross(b - a, c - a)
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        return None
+    nrm, a = nrm[ok] / length[ok, None], a[ok]
+    off = np.einsum("ij,ij->i", nrm, a)
+    counts = (np.abs(P @ nrm.T - off) < tol).sum(0)
+    best = int(np.argmax(counts))
+    return nrm[best], float(off[best]), np.abs(P @ nrm[best] - off[best]) < tol
+
+
+def _on_background_planes(depth, mask, K, tol) -> np.ndarray:
+    """(H, W) bool: the frame pixels within tol of one of up to two planes fitted to the valid pixels of the ring
+    RING_PX outside the mask (rule 4); all False when the ring holds no such plane."""
+    from skimage.morphology import dilation, disk
+
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    pad = RING_PX[1] + 2
+    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
+    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
+    m, d = mask[r0:r1, c0:c1].astype(np.uint8), depth[r0:r1, c0:c1]
+    ring = (dilation(m, disk(RING_PX[1])) > 0) & ~(dilation(m, disk(RING_PX[0])) > 0) & np.isfinite(d) & (d > 0)
+    out = np.zeros(mask.shape, bool)
+    if ring.sum() < 3 / PLANE_MIN:
+        return out
+    jj, ii = np.mgrid[r0:r1, c0:c1]
+    dz = np.where(np.isfinite(d), d, 0.0)
+    xyz = np.stack([((ii + 0.5) - K[0, 2]) / K[0, 0] * dz, ((jj + 0.5) - K[1, 2]) / K[1, 1] * dz, dz], -1)
+    P, on = xyz[ring], np.zeros(m.shape, bool)
+    for _ in range(2):  # the table, then the wall (or the other way round)
+        fit = fit_plane(P, tol) if len(P) >= 3 else None
+        if fit is None or fit[2].sum() < PLANE_MIN * ring.sum():
+            break
+        n, c, inl = fit
+        on |= (np.abs(xyz @ n - c) < tol) & (dz > 0)
+        P = P[~inl]
+    out[r0:r1, c0:c1] = on
+    return out
+
+
 def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, category: str) -> tuple[np.ndarray, dict]:
     """The mask pixels that may become points, and what was dropped -> (keep (H, W) bool, report).
 
     depth (H, W) metres (0 or NaN: no measurement); mask (H, W) bool, a frame's (the rules count frame pixels);
     K (3, 3) the frame's intrinsics in this project's convention (pixel centres at i + 0.5); category: a
     registry name (its largest diagonal bounds the object).
-    report: {"mask_pixels", "kept", "dropped": {"invalid_depth", "edge_band", "depth_outlier"}, "edge_band_px"}.
+    report: {"mask_pixels", "kept", "dropped": {"invalid_depth", "edge_band", "depth_outlier", "support_plane"},
+    "edge_band_px"}.
     Raises BadInput, naming the counts and the minimum, when fewer than MIN_POINTS pixels remain: after rule 1 (no
-    valid depth: the depth map, its units or its registration), or after all three. (The work runs on the mask's
+    valid depth: the depth map, its units or its registration), or after all four. (The work runs on the mask's
     bounding box with a margin; a mask that touches the frame's border loses that margin there, and the
     neighbour shifts wrap around it: harmless unless the object touches two opposite borders.)
     """
@@ -207,17 +268,23 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
             obj |= local
             lo, hi = box
     n_edge = int((rest & ~obj).sum())
-    sub = obj
     keep = np.zeros_like(mask)
-    keep[r0:r1, c0:c1] = sub
+    keep[r0:r1, c0:c1] = obj
+    # rule 4: the band's pixels on the table or the wall beside the object
+    edge = np.zeros_like(mask)
+    edge[r0:r1, c0:c1] = m & ~_interior(m, EDGE_BAND_PX)  # the band of the mask itself, thin objects too
+    on_plane = keep & edge & _on_background_planes(depth, mask, K, PLANE_TOL * float(np.median(d[v])))
+    keep &= ~on_plane
     n_keep = int(keep.sum())
     report = {"mask_pixels": n_mask, "kept": n_keep,
-              "dropped": {"invalid_depth": n_mask - n_valid, "edge_band": n_edge, "depth_outlier": n_far},
+              "dropped": {"invalid_depth": n_mask - n_valid, "edge_band": n_edge, "depth_outlier": n_far,
+                          "support_plane": int(on_plane.sum())},
               "edge_band_px": EDGE_BAND_PX}  # fmt: skip
     if n_keep < MIN_POINTS:
         raise BadInput(f"after filtering only {n_keep} of the mask's {n_mask} frame pixels are left (invalid "
                        f"depth {report['dropped']['invalid_depth']}, edge band {report['dropped']['edge_band']}, "
-                       f"depth outliers {report['dropped']['depth_outlier']}); at least {MIN_POINTS} are needed")  # fmt: skip
+                       f"depth outliers {report['dropped']['depth_outlier']}, on the table or wall "
+                       f"{report['dropped']['support_plane']}); at least {MIN_POINTS} are needed")  # fmt: skip
     return keep, report
 
 
@@ -226,7 +293,8 @@ def describe(report: dict) -> str:
     d = report["dropped"]
     return (f"points from {report['kept']} of the mask's {report['mask_pixels']} pixels (dropped: "
             f"{d['invalid_depth']} without valid depth, {d['edge_band']} behind the silhouette in the "
-            f"{report['edge_band_px']} px edge band, {d['depth_outlier']} too far from the object for its category)")  # fmt: skip
+            f"{report['edge_band_px']} px edge band, {d['depth_outlier']} too far from the object for its category, "
+            f"{d.get('support_plane', 0)} on the table or wall beside it)")  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------------

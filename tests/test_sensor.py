@@ -91,15 +91,15 @@ def test_a_clean_mask_keeps_every_pixel_and_a_bleeding_one_loses_the_wall(frames
         inst = f["inst"]
         mask = f["ids"] == inst["instance_id"]
         keep, rep = robust_point_mask(f["depth"], mask, K, inst["category"])
-        # the rim, the handle, the cavity stay: at most 1 % of a clean mask goes (a laptop screen's far edge, seen
-        # at a grazing angle, can step by more than the jump)
-        assert not (keep & ~mask).any() and rep["kept"] >= 0.99 * mask.sum(), (f["name"], rep)
+        # the rim, the handle, the cavity stay: at most 2 % of a clean mask goes (a laptop screen's far edge, seen
+        # at a grazing angle, can step by more than the jump; the rim within 2 mm of the table goes with the table)
+        assert not (keep & ~mask).any() and rep["kept"] >= 0.98 * mask.sum(), (f["name"], rep)
         d, m = apply_artefact(f["depth"], mask, "dilate", 3, np.random.default_rng(0))
         keep, rep = robust_point_mask(d, m, K, inst["category"])
         bled = m & ~mask
         behind = bled & (d > f["depth"][mask].max() + 0.05)  # what bled onto the wall or far table
         assert not (keep & behind).any(), f["name"]
-        assert (keep & mask).sum() >= 0.99 * mask.sum()  # the object is kept
+        assert (keep & mask).sum() >= 0.98 * mask.sum()  # the object is kept (but its rim on the table)
         assert sum(rep["dropped"].values()) + rep["kept"] == rep["mask_pixels"]
 
 
@@ -180,6 +180,7 @@ def test_on_the_benchmarks_frames_the_object_stays_and_the_wall_goes():
     dilated by 3 px must still lose every pixel on the wall or the table behind (a thin bottle's too)."""
     from legau_min.robust_bench import make_frames
 
+    bled_total = bled_kept = 0
     for k, f in enumerate(make_frames(3, 3, seed=0)):
         inst = f["inst"]
         mask = f["ids"] == inst["instance_id"]
@@ -193,3 +194,26 @@ def test_on_the_benchmarks_frames_the_object_stays_and_the_wall_goes():
         behind = m & ~mask & (f["depth"] > f["depth"][mask].max() + 0.05)
         # at most a stray pixel (the trimesh mug keeps 1, next to its handle): 11 wall pixels moved a pose by 3.5 cm
         assert (keep & behind).sum() <= 2 and (keep & mask).sum() >= 0.97 * mask.sum(), f["name"]
+        bled_total, bled_kept = bled_total + (m & ~mask).sum(), bled_kept + (keep & m & ~mask).sum()
+    # and the table at the contact line goes too (rule 4: without it about a third of the bled pixels stayed)
+    assert bled_kept <= 0.02 * bled_total, (bled_kept, bled_total)
+
+
+def test_fit_plane_finds_the_plane_that_holds_most_points():
+    """A tilted plane n . x = c with 1 mm noise, 40 % of the points elsewhere: RANSAC's plane is the true one
+    (normal up to sign, offset), and its inliers are the plane's points."""
+    from legau_min.sensor import fit_plane
+
+    rng = np.random.default_rng(1)
+    n = np.array([0.1, -0.9, 0.4]) / np.linalg.norm([0.1, -0.9, 0.4])
+    u = np.cross(n, [1.0, 0, 0])
+    u /= np.linalg.norm(u)
+    v = np.cross(n, u)
+    on = 0.7 * n + rng.uniform(-0.2, 0.2, (600, 1)) * u + rng.uniform(-0.2, 0.2, (600, 1)) * v
+    on += rng.normal(0, 0.001, (600, 1)) * n
+    off = rng.uniform(-0.3, 0.3, (400, 3)) + 0.7 * n + 0.05 * n  # a cloud in front of the plane
+    P = np.concatenate([on, off])
+    got_n, got_c, inl = fit_plane(P, tol=0.004)
+    sign = np.sign(got_n @ n)
+    assert np.allclose(sign * got_n, n, atol=0.02) and sign * got_c == pytest.approx(0.7, abs=0.003)
+    assert inl[:600].mean() > 0.99 and inl[600:].mean() < 0.1
