@@ -462,9 +462,10 @@ def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: flo
                   crop_size: int = 64, context: float = CROP_CONTEXT, refine=0, robust: bool = True) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of one object in a full RGB-D frame.
 
-    The points come only from the mask's pixels that pass the sensor filter (sensor.robust_point_mask: valid
-    depth, outside a 3 px band along the mask's edge, depth-connected to the object); `filter` reports how many
-    frame pixels each rule dropped. The whole mask still frames the crop and is what refinement compares with.
+    The points come only from the mask's pixels that pass the sensor filter (sensor.robust_point_mask: a valid
+    depth; in the mask's 4 px edge band, only pixels depth-continuous with the object; no region too far behind
+    it or too large for the category; none on the table's or the wall's plane beside it); `filter` reports how
+    many frame pixels each rule dropped. The whole mask still frames the crop and is what refinement compares with.
     robust=False turns the filter off (every mask pixel with a valid depth is a point: what bench-robust
     compares against).
 
