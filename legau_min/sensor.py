@@ -42,9 +42,11 @@ So a frame's mask pixels pass four rules, and the report says how many each one 
 4. **support plane**: what rules 2 and 3 keep of the band includes the table where the object stands on it: those
    pixels lie at the object's own depth, and a mask dilated by 3 px inflated sizes by 21-30 % with them. The
    valid frame pixels in a ring RING_PX outside the mask (beyond any bleed or slip the filter allows for) are the
-   background beside the object; RANSAC (PLANE_TRIALS fixed-seed trials) fits up to two planes to them, each
-   holding at least PLANE_MIN of the ring (the table, the wall), and a band pixel within PLANE_TOL times the
-   median depth of one (2 mm at 0.7 m) is dropped. The object's own rim at the contact line lies within that of
+   background beside the object; RANSAC (PLANE_TRIALS fixed-seed trials) fits up to two planes to them (the
+   table, the wall), each holding at least PLANE_MIN of the ring pixels no plane before it holds, and a tenth of
+   the ring (measured against the whole ring, a table beside a wall that held 71 % of it could never count, and a
+   trimesh mug turned 52-64 deg on its dilated masks); a band pixel within PLANE_TOL times the median depth of
+   one (2 mm at 0.7 m) is dropped. The object's own rim at the contact line lies within that of
    the table too and goes with it; an eroded mask loses a millimetre-thin strip. PLANE_TOL was chosen on val's
    frames (`bench-robust --split val`): 0.003 and 0.0075 both raised the frames meeting the bar from 262 to 278
    of 300, and 0.0075 lost a clean frame.
@@ -146,8 +148,8 @@ def _on_background_planes(depth, mask, K, tol) -> np.ndarray:
     P, on = xyz[ring], np.zeros(m.shape, bool)
     for _ in range(2):  # the table, then the wall (or the other way round)
         fit = fit_plane(P, tol) if len(P) >= 3 else None
-        if fit is None or fit[2].sum() < PLANE_MIN * ring.sum():
-            break
+        if fit is None or fit[2].sum() < max(PLANE_MIN * len(P), PLANE_MIN / 3 * ring.sum()):
+            break  # a plane holds PLANE_MIN of what the planes before left (and a tenth of the ring)
         n, c, inl = fit
         on |= (np.abs(xyz @ n - c) < tol) & (dz > 0)
         P = P[~inl]
