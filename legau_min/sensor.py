@@ -61,6 +61,7 @@ import numpy as np
 
 from .categories import get_category
 from .errors import BadInput
+from .geometry import backproject
 
 MIN_POINTS = 16  # fewest frame pixels of the mask with a valid depth, after filtering, to predict from
 EDGE_BAND_PX = 4  # frame pixels within this distance of the mask's boundary form its edge band
@@ -128,33 +129,37 @@ def fit_plane(P: np.ndarray, tol: float, trials: int = PLANE_TRIALS, seed: int =
     return nrm[best], float(off[best]), np.abs(P @ nrm[best] - off[best]) < tol
 
 
-def _on_background_planes(depth, mask, K, tol) -> np.ndarray:
-    """(H, W) bool: the frame pixels within tol of one of up to two planes fitted to the valid pixels of the ring
-    RING_PX outside the mask (rule 4); all False when the ring holds no such plane."""
+def _box(mask: np.ndarray, pad: int) -> tuple[slice, slice]:
+    """The mask's bounding box grown by `pad` pixels (clipped at the frame): where a rule needs to look."""
+    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
+    return (slice(max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])),
+            slice(max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])))  # fmt: skip
+
+
+def _box_points(depth: np.ndarray, box: tuple[slice, slice], K: np.ndarray) -> np.ndarray:
+    """(h, w, 3) camera points of the box's pixels (geometry.backproject at the pixel centres)."""
+    jj, ii = np.mgrid[box]
+    return backproject(np.stack([ii + 0.5, jj + 0.5], -1), depth[box], K)
+
+
+def _background_planes(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, tol: float) -> list[tuple]:
+    """[(n, c)]: up to two planes n . x = c fitted by RANSAC to the valid pixels of the ring RING_PX outside the
+    mask (rule 4), each holding PLANE_MIN of the ring pixels no plane before it holds and a tenth of the ring."""
     from skimage.morphology import dilation, disk
 
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    pad = RING_PX[1] + 2
-    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
-    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
-    m, d = mask[r0:r1, c0:c1].astype(np.uint8), depth[r0:r1, c0:c1]
+    box = _box(mask, RING_PX[1] + 2)
+    m, d = mask[box].astype(np.uint8), depth[box]
     ring = (dilation(m, disk(RING_PX[1])) > 0) & ~(dilation(m, disk(RING_PX[0])) > 0) & np.isfinite(d) & (d > 0)
-    out = np.zeros(mask.shape, bool)
     if ring.sum() < 3 / PLANE_MIN:
-        return out
-    jj, ii = np.mgrid[r0:r1, c0:c1]
-    dz = np.where(np.isfinite(d), d, 0.0)
-    xyz = np.stack([((ii + 0.5) - K[0, 2]) / K[0, 0] * dz, ((jj + 0.5) - K[1, 2]) / K[1, 1] * dz, dz], -1)
-    P, on = xyz[ring], np.zeros(m.shape, bool)
+        return []
+    P, planes = _box_points(depth, box, K)[ring], []
     for _ in range(2):  # the table, then the wall (or the other way round)
         fit = fit_plane(P, tol) if len(P) >= 3 else None
         if fit is None or fit[2].sum() < max(PLANE_MIN * len(P), PLANE_MIN / 3 * ring.sum()):
-            break  # a plane holds PLANE_MIN of what the planes before left (and a tenth of the ring)
-        n, c, inl = fit
-        on |= (np.abs(xyz @ n - c) < tol) & (dz > 0)
-        P = P[~inl]
-    out[r0:r1, c0:c1] = on
-    return out
+            break
+        planes.append(fit[:2])
+        P = P[~fit[2]]
+    return planes
 
 
 def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, category: str) -> tuple[np.ndarray, dict]:
@@ -180,19 +185,15 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
         raise BadInput(f"the mask has {n_mask} frame pixel{'s' * (n_mask != 1)} and {what} in the depth map; at least {MIN_POINTS} "
                        "valid depth pixels are needed (is the depth registered to the colour image, in the "
                        "frame's resolution, with 0 or NaN only where there is no measurement?)")  # fmt: skip
-    rows, cols = np.flatnonzero(mask.any(1)), np.flatnonzero(mask.any(0))
-    pad = EDGE_BAND_PX + 2  # work on the mask's bounding box (plus a margin): the rest of the frame is not read
-    r0, r1 = max(rows[0] - pad, 0), min(rows[-1] + pad + 1, mask.shape[0])
-    c0, c1 = max(cols[0] - pad, 0), min(cols[-1] + pad + 1, mask.shape[1])
-    m, d, v = mask[r0:r1, c0:c1], depth[r0:r1, c0:c1], valid[r0:r1, c0:c1]
+    win = _box(mask, EDGE_BAND_PX + 2)  # work on the mask's bounding box (plus a margin): the rest is not read
+    m, d, v = mask[win], depth[win], valid[win]
     band = v & ~_interior(m, EDGE_BAND_PX)
     inner = v & ~band
     thin = inner.sum() < max(MIN_POINTS, EDGE_KEEP_MIN * n_valid)
     if thin:  # a thin or tiny object: its rim is most of it
         inner, band = v, np.zeros_like(v)
     jump = DEPTH_JUMP * float(np.median(d[v]))
-    jj, ii = np.mgrid[r0:r1, c0:c1]
-    xyz = np.stack([((ii + 0.5) - K[0, 2]) / K[0, 0] * d, ((jj + 0.5) - K[1, 2]) / K[1, 1] * d, d], -1)
+    xyz = _box_points(depth, win, K)
     try:
         limit = SIZE_SLACK * get_category(category).diag_range[1]
     except ValueError as e:
@@ -270,13 +271,13 @@ def robust_point_mask(depth: np.ndarray, mask: np.ndarray, K: np.ndarray, catego
             obj |= local
             lo, hi = box
     n_edge = int((rest & ~obj).sum())
+    # rule 4: the band's pixels on the table or the wall beside the object (the mask's own band, thin objects too)
+    tol = PLANE_TOL * float(np.median(d[v]))
+    candidates, on_plane = obj & m & ~_interior(m, EDGE_BAND_PX), np.zeros_like(obj)
+    for n, c in _background_planes(depth, mask, K, tol):
+        on_plane |= candidates & (np.abs(xyz @ n - c) < tol)
     keep = np.zeros_like(mask)
-    keep[r0:r1, c0:c1] = obj
-    # rule 4: the band's pixels on the table or the wall beside the object
-    edge = np.zeros_like(mask)
-    edge[r0:r1, c0:c1] = m & ~_interior(m, EDGE_BAND_PX)  # the band of the mask itself, thin objects too
-    on_plane = keep & edge & _on_background_planes(depth, mask, K, PLANE_TOL * float(np.median(d[v])))
-    keep &= ~on_plane
+    keep[win] = obj & ~on_plane
     n_keep = int(keep.sum())
     report = {"mask_pixels": n_mask, "kept": n_keep,
               "dropped": {"invalid_depth": n_mask - n_valid, "edge_band": n_edge, "depth_outlier": n_far,
