@@ -275,8 +275,9 @@ def instance_rates(samples: list[dict], metric: str, group: str | None = None) -
     return {i: (cats[i], hits[i] / counts[i]) for i in hits}
 
 
-def group_rate(s: dict, metric: str, group: str) -> float:
-    """One seed's success rate of `metric` in `group`, averaged over categories (eval's mean); NaN if empty."""
+def group_rate(s: dict, metric: str, group: str | None) -> float:
+    """One seed's success rate of `metric` in `group` (None: all samples), averaged over categories (eval's mean);
+    NaN if empty."""
     ok, sel = success(s, metric), group_mask(s, group)
     if sel is None or not sel.any():
         return float("nan")
@@ -603,8 +604,7 @@ def compare(arm: list[dict], base: list[dict]) -> dict:
     what a study's table says of one arm against full, for runs that no single study trained (other data)."""
     out = {}
     for metric in DELTA_METRICS:
-        score = [[float(np.mean([success(x, metric)[np.asarray(x["category"]) == c].mean()
-                                 for c in np.unique(x["category"])])) for x in runs] for runs in (arm, base)]  # fmt: skip
+        score = [[group_rate(x, metric, None) for x in runs] for runs in (arm, base)]  # eval's mean over categories
         p = paired_bootstrap(instance_rates(arm, metric), instance_rates(base, metric))
         sb = seed_bootstrap(arm, base, metric)
         out[metric] = {"arm": score[0], "base": score[1], "p": p, "s": sb, "real": is_real(p, sb)}
