@@ -36,6 +36,11 @@ COMMANDS = {
         "tune_refine_main",
         "choose test-time refinement on val and record it in the checkpoint (--refine auto)",
     ),
+    "tune-pose": (
+        "legau_min.estimators",
+        "tune_pose_main",
+        "choose the pose estimator (--pose-from) on val and record it in the checkpoint (--pose-from auto)",
+    ),
     "bench-robust": (
         "legau_min.robust_bench",
         "main",

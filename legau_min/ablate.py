@@ -83,6 +83,17 @@ ARMS = {
         model={"nocs_second_pass": True},
     ),
     "pose_reads_field": Arm("the pose head reads the field over the whole cube", model={"pose_reads_field": True}),
+    # pose of objects with a front (issue: camera and laptop within 5 degrees and 2 centimetres)
+    "front": Arm(
+        "t and s in metres / 0.2 m, the rotation's angle, three pose heads, a NOCS confidence",
+        model={"pose_heads": "three", "nocs_confidence": True},
+        weights={"pose_length": 0.2, "rotation_form": "angle"},
+    ),  # fmt: skip
+    "no_field_front": Arm(
+        "no_field with front's levers",
+        model={"use_field": False, "pose_heads": "three", "nocs_confidence": True},
+        weights={"pose_length": 0.2, "rotation_form": "angle"},
+    ),  # fmt: skip
 }
 DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN
 MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 3 seeds for these

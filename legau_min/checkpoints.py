@@ -28,7 +28,8 @@ CKPT_VERSION = 3  # bump when the file layout or the model changes: older files 
 RETRAIN = (
     "python -m legau_min train --config small --data data/legau_small --out runs/legau_small --steps 5000 --threads 1"
 )
-ADDED_SWITCHES = {"nocs_from_field": False, "nocs_second_pass": False, "pose_reads_field": False}
+ADDED_SWITCHES = {"nocs_from_field": False, "nocs_second_pass": False, "pose_reads_field": False, "pose_heads": "one",
+                  "nocs_confidence": False}  # fmt: skip
 """Config fields added after version 3 whose value in an older file is known: the switches were off (they add
 modules; a file without them has none), so a missing one takes this value instead of failing."""
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"
@@ -119,6 +120,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
             f"model.py?); retrain it. Details: {' '.join(str(e).split())[:400]}"
         ) from e
     model.recommended_refine = blob.get("refine")  # refine.RECORD_KEY: what `--refine auto` uses (tune-refine)
+    model.recommended_pose_from = blob.get("pose_from")  # what `--pose-from auto` uses (estimators.resolve_pose_from)
     return model.eval(), blob
 
 

@@ -11,7 +11,9 @@ What is measured (metrics.py holds the definitions, after cutoop):
   and then averaged over the categories. Mugs are scored with the label of each sample: `none` when the handle
   is visible, `y-cone` when it is hidden (NOCS's protocol); the table also lists the two groups separately.
 - `--pose-from head` scores the regressed pose; `--pose-from nocs` the NOCS + RANSAC-Umeyama baseline from
-  the same network's NOCS (size from the 99th percentile of |NOCS - 0.5|, see geometry.pose_from_nocs).
+  the same network's NOCS (size from the 99th percentile of |NOCS - 0.5|, see geometry.pose_from_nocs);
+  `nocs_weighted` and `fused` use the learned NOCS confidences (estimators.py); `auto` (the default) is what the
+  checkpoint records, the head when it records nothing.
 - Shape: Chamfer-L1 (canonical units, object diagonal 1) between the centres of the Gaussians with opacity
   >= 0.5 and the 2048 stored true-surface points of the instance. When no Gaussian reaches 0.5 the 64 most
   opaque are used and the sample is counted in `empty_fields`. No alignment about y is searched for y-cone
@@ -163,15 +165,15 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
     has a field, the Gaussians' surface points (a list of (k_i, 3) canonical centres with opacity >= 0.5), the
     list `empty` (no Gaussian reached 0.5) and, with field=True, the FIELD_KEYS (B,) arrays (`field_view_metrics`).
 
-    pose_from: "head" (regressed) or "nocs" (pose_from_nocs on the predicted NOCS clipped to [0, 1], seeded
-    per sample). refine: steps of test-time refinement through the field (an int, or a refine.RefineConfig),
+    pose_from: one of estimators.POSE_FROM: "head" (regressed), "nocs" (pose_from_nocs on the predicted NOCS
+    clipped to [0, 1], seeded per sample), "nocs_weighted" or "fused" (the NOCS confidences; estimators.py). refine: steps of test-time refinement through the field (an int, or a refine.RefineConfig),
     starting from that pose; 0 = none. With refinement `refine_s` (seconds spent refining this batch) and
     `refined` (B,) bool (the pose moved) are added.
     """
-    from .geometry import pose_from_nocs
+    from .estimators import POSE_FROM, estimate_pose
 
-    if pose_from not in ("head", "nocs"):
-        raise ValueError(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
+    if pose_from not in POSE_FROM:
+        raise ValueError(f"pose_from must be one of {POSE_FROM}, got {pose_from!r}")
     dev = module_device(model)  # the model may sit on a GPU: the batch goes there, the numbers come back
     feats = None if image_features is None else image_features.to(dev)
     b_dev = batch_to(b, dev)
@@ -179,12 +181,15 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
     out = outputs_to_cpu(out_dev)
     res = {"nocs": out.nocs.numpy(), "R": out.rotation.numpy(), "t": out.translation.numpy(),
            "size": out.size.numpy()}  # fmt: skip
-    if pose_from == "nocs":
+    if pose_from != "head":
+        conf = getattr(out, "nocs_log_b", None)  # (B, N), or None without Config.nocs_confidence
+        if pose_from != "nocs" and conf is None:
+            raise ValueError(f"pose_from={pose_from!r} needs a model trained with Config.nocs_confidence")
         R, t, s = [], [], []
         for i in range(len(b)):
-            Ri, ti, si, _, _ = pose_from_nocs(
-                out.nocs[i].double().clamp(0, 1).numpy(), b.points[i].double().numpy(), seed=[seed, i]
-            )
+            log_b = None if conf is None else conf[i].double().numpy()
+            Ri, ti, si = estimate_pose(pose_from, (res["R"][i], res["t"][i], res["size"][i]), out.nocs[i].double().numpy(),
+                                       b.points[i].double().numpy(), log_b, seed=[seed, i])  # fmt: skip
             R.append(Ri), t.append(ti), s.append(si)
         res.update(R=np.stack(R), t=np.stack(t), size=np.stack(s))
     if refine:
@@ -586,7 +591,10 @@ def main(argv=None) -> int:
     ap.add_argument("--split", default="val",
                     help="split to score: train, val (default, held-out shapes) or test (held-out shapes nobody "
                          "tunes on; make-data --test-instances-per-category writes it)")  # fmt: skip
-    ap.add_argument("--pose-from", default="head", choices=["head", "nocs"], help="regressed pose or NOCS + Umeyama")
+    ap.add_argument("--pose-from", default="auto",
+                    help="head (regressed), nocs (RANSAC Umeyama on the NOCS), nocs_weighted (Umeyama weighted by the "
+                         "NOCS confidences), fused (the head's t, s and the mean of both rotations), or auto: what the "
+                         "checkpoint records (default %(default)s; estimators.py)")  # fmt: skip
     ap.add_argument("--refine", type=refine_arg, default=0,
                     help="test-time refinement steps N through the field, or 'auto': the checkpoint's recommended "
                          "refinement (default 0 = none; data_samples/results/refinement.md)")  # fmt: skip
@@ -618,6 +626,10 @@ def main(argv=None) -> int:
                     help="--nocs-dir without pose files: fx,fy,cx,cy, OpenCV convention (default NOCS CAMERA's "
                          "577.5,577.5,319.5,239.5; REAL275: 591.0125,590.16775,322.525,244.11084)")  # fmt: skip
     a = ap.parse_args(argv)
+    from .estimators import check_pose_from, resolve_pose_from
+
+    if a.pose_from != "auto":
+        check_pose_from(a.pose_from)  # before any work: a typo fails fast
     if a.json:
         from .files import check_writable_file
 
@@ -636,6 +648,8 @@ def main(argv=None) -> int:
         K = _four_floats(a.intrinsics, "--intrinsics") if a.intrinsics else None
         model, blob = load_checkpoint(a.checkpoint)
         a.refine = resolve_refine(a.refine, model, a.checkpoint)
+        a.pose_from = resolve_pose_from(a.pose_from, model)
+        check_pose_from(a.pose_from, model.cfg)
         model = model.to(device)
         res = evaluate_nocs_dir(model, a.nocs_dir, a.pose_from, K, a.seed, refine=a.refine)
         m = res.pop("meta")
@@ -664,6 +678,8 @@ def main(argv=None) -> int:
         paths = mesh_files(a.meshes)
     model, blob = load_checkpoint(a.checkpoint)
     a.refine = resolve_refine(a.refine, model, a.checkpoint)  # 0 or a RefineConfig
+    a.pose_from = resolve_pose_from(a.pose_from, model)
+    check_pose_from(a.pose_from, model.cfg)
     model = model.to(device)  # read to the CPU (whatever device wrote it), then moved
     t0 = time.perf_counter()
     medoids = canonical_medoid_surfaces()  # training shape seeds 0-15: the same reference for every dataset

@@ -495,3 +495,40 @@ def pose_from_nocs(
     if isinstance(nocs, torch.Tensor):
         size = torch.as_tensor(size, dtype=nocs.dtype, device=nocs.device)
     return R, t, size, scale, inliers
+
+
+def weighted_pose_from_nocs(nocs, points, log_b, *, size_quantile: float = 0.99):
+    """Pose and size from per-point NOCS by one Umeyama fit, each point weighted by its predicted confidence.
+
+    nocs: (N, 3) NOCS in [0, 1];  points: (N, 3) camera-frame metres;  log_b: (N,) the confidence head's log b
+    (model.NOCSConfidence: the predicted scale of the point's NOCS error). Weights w = exp(-2 log b) = 1 / b^2,
+    the inverse of a Laplace variance 2 b^2 up to the constant, so the fit is the weighted least-squares one
+    when the errors are independent; log b is shifted by its minimum first (the weights' scale cancels).
+    Returns R (3, 3), t (3,) metres, size (3,) metres, scale (the box diagonal), as `pose_from_nocs`
+    (without its inlier mask): no RANSAC, the confidences do the rejecting, and one fit costs one 3 x 3 SVD.
+    Size: 2 scale times the `size_quantile` quantile of |nocs - 0.5| per axis over the points that hold the
+    top 90 % of the weight (the least trusted points would inflate it, as one wrong point inflates a maximum).
+    """
+    nocs = np.asarray(nocs, dtype=np.float64)
+    points = np.asarray(points, dtype=np.float64)
+    log_b = np.asarray(log_b, dtype=np.float64)
+    if nocs.ndim != 2 or nocs.shape[-1] != 3 or log_b.shape != nocs.shape[:1]:
+        raise ValueError(f"nocs must be (N, 3) and log_b (N,), got {nocs.shape} and {log_b.shape}")
+    w = np.exp(-2.0 * (log_b - log_b.min()))
+    scale, R, t = umeyama(nocs - 0.5, points, w)
+    order = np.argsort(-w)
+    keep = order[: int(np.searchsorted(np.cumsum(w[order]), 0.9 * w.sum())) + 1]
+    half = np.quantile(np.abs(nocs[keep] - 0.5), size_quantile, axis=0)
+    return R, t, 2.0 * float(scale) * half, float(scale)
+
+
+def mean_rotation(Ra, Rb, wa: float = 0.5):
+    """The chordal mean of two rotations (3, 3): the rotation nearest (Frobenius) to wa Ra + (1 - wa) Rb.
+
+    The SVD U S V^T of the blend gives U diag(1, 1, det(U V^T)) V^T (the projection onto SO(3)); for two
+    rotations a angle theta apart it lies on the geodesic between them, at theta / 2 when wa = 0.5.
+    """
+    M = wa * np.asarray(Ra, dtype=np.float64) + (1.0 - wa) * np.asarray(Rb, dtype=np.float64)
+    U, _, Vh = np.linalg.svd(M)
+    d = np.sign(np.linalg.det(U @ Vh))
+    return U @ np.diag([1.0, 1.0, d]) @ Vh

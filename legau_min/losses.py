@@ -3,7 +3,9 @@
 In reading order:
 - `nocs_loss`: Smooth-L1 on NOCS, symmetry-aware (the best rotation about y has a closed form), and
   `nocs_error`, the per-point L1 of the same residual.
-- `rotation_loss`, `translation_loss`, `size_loss` (and `pose_losses`): L1 on 6D rotation, t and size.
+- `rotation_loss` (L1 on the raw 6D output, the paper's) or `rotation_angle_loss` (the decoded rotation's geodesic
+  angle), `translation_loss`, `size_loss` (L1, metres over one fixed length or over each object's diagonal),
+  and `pose_losses`; `confidence_loss`, the Laplace NLL that trains the NOCS confidences.
 - `ssim`: a torch SSIM equal to scikit-image's Wang et al. (2004) settings; `rgb_losses`: L1 + (1 - SSIM).
 - `depth_loss`: masked L1 on rendered depth, canonical units; `silhouette_loss`: L1 of alpha against the mask.
 - `feature_loss`: 1 - cosine between rendered and target features on the ground-truth mask, and
@@ -30,6 +32,9 @@ from .geometry import matrix_to_rotation_6d
 
 LOSS_SYMMETRIES = ("none", "y-cone")
 """Symmetry labels the losses understand (the labels a `Batch` carries; see data.py)."""
+ROTATION_FORMS = ("6d", "angle")
+"""What the rotation loss compares: the raw 6D output (`rotation_loss`) or the decoded rotation's angle
+(`rotation_angle_loss`)."""
 
 
 def _check_sym(sym: list[str], batch: int) -> torch.Tensor:
@@ -131,13 +136,15 @@ def nocs_loss(
 
 
 def rotation_loss(pred_rot: torch.Tensor, gt_R: torch.Tensor, sym: list[str]) -> torch.Tensor:
-    """L1 on the 6D rotation: a scalar.
+    """L1 on the 6D rotation: a scalar (the paper's form, eq. 10; `LossWeights.rotation_form = "6d"`).
 
     pred_rot: (B, 6) the network's 6D output [x column, y column] (or (B, 3, 3) matrices, whose 6D is taken);
     gt_R: (B, 3, 3);  sym: B labels. Supervises the rotation head. For a `y-cone` sample only the y column
     (the last 3 entries) is compared: its x column is arbitrary, and the y-first 6D decoding (README, "Conventions")
     makes the y column the symmetry axis exactly. Each sample's loss is the mean over the entries it
     supervises (6 or 3), so both kinds weigh the same; then the mean over the batch.
+    On the raw output it also penalises what decoding discards: the vectors' norms and the part of the first
+    vector along the second. `rotation_angle_loss` scores the decoded rotation instead.
     """
     if pred_rot.shape[-2:] == (3, 3):
         pred_rot = matrix_to_rotation_6d(pred_rot)
@@ -153,44 +160,101 @@ def rotation_loss(pred_rot: torch.Tensor, gt_R: torch.Tensor, sym: list[str]) ->
     return torch.where(cone, y_only, full).mean()
 
 
-def _per_object(x: torch.Tensor, scale: torch.Tensor | None) -> torch.Tensor:
-    """x (B, 3) in metres, or divided per sample by scale (B,) metres: canonical units (the object's diagonal 1)."""
-    return x if scale is None else x / scale[:, None]
+def _angle(sin: torch.Tensor, cos: torch.Tensor) -> torch.Tensor:
+    """atan2 of a non-negative sine and a cosine: an angle in [0, pi] whose gradient stays finite at 0 and pi,
+    where arccos of the cosine alone has an infinite derivative."""
+    return torch.atan2(sin, cos)
 
 
-def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+def rotation_angle_loss(pred_R: torch.Tensor, gt_R: torch.Tensor, sym: list[str], eps: float = 1e-12) -> torch.Tensor:
+    """The geodesic angle between the decoded and the true rotation, in radians: a scalar (the mean over B).
+
+    pred_R: (B, 3, 3) the decoded rotation (LEGAUOutput.rotation, y-first), gt_R: (B, 3, 3), sym: B labels.
+    `none`: the angle of pred_R^T gt_R, atan2(|vee(M - M^T)| / 2, (tr M - 1) / 2), the error the metric counts.
+    `y-cone`: the angle between the two y columns alone (the symmetry axis; a turn about it is no error),
+    atan2(|y_p x y_g|, y_p . y_g). Both are what `metrics.rotation_error_deg` reports, in radians, and neither
+    sees the raw 6D vectors' norms or the part of the first vector that decoding discards
+    (`LossWeights.rotation_form = "angle"`). eps keeps the sine's square root differentiable at an exact 0.
+    """
+    if pred_R.shape[-2:] != (3, 3) or pred_R.ndim != 3 or gt_R.shape != pred_R.shape:
+        raise ValueError(f"pred_R and gt_R must both be (B, 3, 3), got {tuple(pred_R.shape)} and {tuple(gt_R.shape)}")
+    cone = _check_sym(sym, pred_R.shape[0]).to(pred_R.device)
+    M = pred_R.transpose(-1, -2) @ gt_R  # (B, 3, 3)
+    skew = torch.stack([M[:, 2, 1] - M[:, 1, 2], M[:, 0, 2] - M[:, 2, 0], M[:, 1, 0] - M[:, 0, 1]], -1)
+    full = _angle(0.5 * torch.sqrt((skew * skew).sum(-1) + eps), 0.5 * (M.diagonal(0, -2, -1).sum(-1) - 1.0))
+    yp, yg = pred_R[:, :, 1], gt_R[:, :, 1]
+    c = torch.linalg.cross(yp, yg, dim=-1)
+    y_only = _angle(torch.sqrt((c * c).sum(-1) + eps), (yp * yg).sum(-1))
+    return torch.where(cone, y_only, full).mean()
+
+
+def _per_object(x: torch.Tensor, scale) -> torch.Tensor:
+    """x (B, 3) in metres; scale: None (metres), a float (one length for every object, metres) or (B,) metres
+    per sample (each object's diagonal: canonical units)."""
+    if scale is None:
+        return x
+    if isinstance(scale, (int, float)):
+        if not scale > 0:
+            raise ValueError(f"a pose length must be > 0 metres, got {scale}")
+        return x / scale
+    return x / scale[:, None]
+
+
+def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor, scale=None) -> torch.Tensor:
     """L1 on translation (B, 3): mean over entries. Supervises the translation head.
 
-    scale: (B,) each object's bounding-box diagonal in metres, or None. With it the error is in canonical units
-    (metres / diagonal), so a centimetre weighs as much on a small mug as on a laptop: what training uses. Without
-    it, metres, as the paper writes it (a 1 cm error of a 15 cm mug would then cost 0.01).
+    scale: how a metre is counted. None: metres, as the paper writes it. A float L (metres): metres / L, the same
+    for every object, so a centimetre costs the same on a mug as on a laptop, as the 2 cm and 5 cm of the metrics
+    count it; training uses L = `LossWeights.pose_length` (0.2 m, see there). A (B,) tensor of each object's
+    bounding-box diagonal: canonical units (metres / diagonal), which weighs a centimetre on a 0.44 m laptop at a
+    third of one on a 0.15 m mug (the first recipe's choice, `pose_length=None`).
     """
     if pred_t.shape != gt_t.shape:
         raise ValueError(f"pred_t and gt_t shapes differ: {tuple(pred_t.shape)} vs {tuple(gt_t.shape)}")
     return (_per_object(pred_t, scale) - _per_object(gt_t, scale)).abs().mean()
 
 
-def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor, scale: torch.Tensor | None = None) -> torch.Tensor:
+def size_loss(pred_size: torch.Tensor, gt_size: torch.Tensor, scale=None) -> torch.Tensor:
     """L1 on the bounding-box side lengths (B, 3): mean over entries; scale as in `translation_loss`."""
     if pred_size.shape != gt_size.shape:
         raise ValueError(f"pred_size and gt_size shapes differ: {tuple(pred_size.shape)} vs {tuple(gt_size.shape)}")
     return (_per_object(pred_size, scale) - _per_object(gt_size, scale)).abs().mean()
 
 
-def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym, scale=None) -> dict[str, torch.Tensor]:
+def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym, scale=None,
+                rotation_form: str = "6d") -> dict[str, torch.Tensor]:  # fmt: skip
     """The three pose terms {"rot", "trans", "size"} (scalars); L_pose is their sum (see `total_loss`).
 
     Paper, sec. 3.8, eq. 10: L_pose = L1(R, R*) + L1(t, t*) + L1(s, s*), R in its 6D form. Differences: only the
-    y column for y-symmetric samples (`rotation_loss`), and t and s in canonical units when `scale` is given.
+    y column (or axis) for y-symmetric samples, and t and s divided by a length when `scale` is given.
 
-    scale: (B,) object diagonals in metres for translation and size in canonical units (training passes it), or
-    None for metres.
+    pred_rot: (B, 6) raw 6D with rotation_form "6d" (`rotation_loss`), (B, 3, 3) decoded with "angle"
+    (`rotation_angle_loss`). scale: None for metres, a float length in metres (training: `pose_length`) or (B,)
+    object diagonals (canonical units); see `translation_loss`.
     """
-    return {
-        "rot": rotation_loss(pred_rot, gt_R, sym),
-        "trans": translation_loss(pred_t, gt_t, scale),
-        "size": size_loss(pred_size, gt_size, scale),
-    }
+    if rotation_form not in ROTATION_FORMS:
+        raise ValueError(f"rotation_form must be one of {ROTATION_FORMS}, got {rotation_form!r}")
+    rot = rotation_loss(pred_rot, gt_R, sym) if rotation_form == "6d" else rotation_angle_loss(pred_rot, gt_R, sym)
+    return {"rot": rot, "trans": translation_loss(pred_t, gt_t, scale), "size": size_loss(pred_size, gt_size, scale)}
+
+
+def confidence_loss(log_b: torch.Tensor, err: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """The Laplace negative log-likelihood of each point's NOCS error under its predicted scale: a scalar.
+
+    log_b: (B, N) the confidence head's log b (model.NOCSConfidence); err: (B, N) the per-point symmetric L1 NOCS
+    error (`nocs_error`), detached: the confidence learns how wrong the NOCS is, the NOCS does not learn to look
+    confident. mean(err / b + log b) is minimised at b = err's expected value, so exp(-log b) ranks the points
+    by how far their NOCS can be trusted; `geometry.weighted_pose_from_nocs` weighs them by 1 / b^2 (a Laplace
+    variance is 2 b^2).
+    """
+    if log_b.shape != err.shape:
+        raise ValueError(
+            f"log_b and err must have the same (B, N) shape, got {tuple(log_b.shape)} and {tuple(err.shape)}"
+        )
+    nll = err.detach() * torch.exp(-log_b) + log_b
+    if mask is None:
+        return nll.mean()
+    return _masked_mean(nll, mask)
 
 
 # --- SSIM and the RGB loss -------------------------------------------------------------------------
@@ -429,6 +493,13 @@ class LossWeights:
     new too: eight 32 px views leave the shape under-determined, and with them the val Chamfer-L1 of the field
     halved at equal steps (data_samples/results/field.md); sending their gradient into the trunk at 0.1 instead of 0.01
     made pose and shape worse, so both factors are 0.01.
+
+    The pose options: `pose_length` (metres) divides the translation and size errors by one length for every
+    object, so a centimetre costs the same on a mug and on a laptop, as the metrics count it; None divides by
+    each object's diagonal (canonical units), which weighs a laptop's centimetre at a third of a mug's. 0.2 m
+    is the harmonic mean of the categories' middle diagonals: the average centimetre costs what it did.
+    `rotation_form` "angle" scores the decoded rotation (`rotation_angle_loss`) instead of the raw 6D output.
+    `confidence` weighs the NOCS confidences' NLL, which reaches only their own head (model.NOCSConfidence).
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
@@ -443,9 +514,18 @@ class LossWeights:
     render_to_trunk: float = 0.01  # factor on the rendered terms' gradient in the shared trunk (1 = paper's sum)
     shape_to_trunk: float = 0.01  # factor on the 3D terms' gradient in the shared trunk (occupancy, anchor)
     geometry_to_trunk: float | None = None  # factor for the rendered depth and silhouette (None: render_to_trunk)
+    confidence: float = 0.1  # on the NOCS confidence's Laplace NLL (Config.nocs_confidence; it trains that head alone)
     # --- options (not weights) ---
+    pose_length: float | None = None  # metres: translation and size L1 divided by this one length (None: each diagonal)
+    rotation_form: str = "6d"  # "6d": L1 on the raw 6D output (paper); "angle": the decoded rotation's geodesic angle
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
     feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)
+
+    def __post_init__(self):
+        if self.rotation_form not in ROTATION_FORMS:
+            raise ValueError(f"LossWeights.rotation_form must be one of {ROTATION_FORMS}, got {self.rotation_form!r}")
+        if self.pose_length is not None and not (isinstance(self.pose_length, (int, float)) and self.pose_length > 0):
+            raise ValueError(f"LossWeights.pose_length is a length in metres (> 0) or None, got {self.pose_length!r}")
 
     @classmethod
     def paper(cls, **kw) -> LossWeights:
@@ -460,7 +540,8 @@ SHAPE_TERMS = ("occupancy", "anchor")
 """The field's 3D terms against the true surface (`shape_losses`)."""
 FIELD_TERMS = RENDERED_TERMS + SHAPE_TERMS
 """Every term that reaches the network only through the Gaussian decoder; the others are the NOCS and pose terms."""
-LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask", "occupancy", "anchor")
+LOSS_TERMS = ("nocs", "rot", "trans", "size", "rgb_l1", "rgb_ssim", "depth", "feature", "mask", "occupancy", "anchor",
+              "nocs_conf")  # fmt: skip
 """The names `total_loss` accepts, as returned by the loss functions above."""
 
 
@@ -468,7 +549,7 @@ def term_factors(w: LossWeights) -> dict[str, float]:
     """{term: the factor it enters the total with}, for every name in LOSS_TERMS."""
     return {"nocs": w.nocs, "rot": w.pose, "trans": w.pose, "size": w.pose, "rgb_l1": w.rgb,
             "rgb_ssim": w.rgb * w.ssim, "depth": w.depth, "feature": w.feature, "mask": w.mask,
-            "occupancy": w.occupancy, "anchor": w.anchor}  # fmt: skip
+            "occupancy": w.occupancy, "anchor": w.anchor, "nocs_conf": w.confidence}  # fmt: skip
 
 
 def total_loss(

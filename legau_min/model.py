@@ -109,6 +109,8 @@ class Config:
     # --- heads ---
     head_hidden: int = 64  # hidden width of the NOCS head
     pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
+    pose_heads: str = "one"  # "one": one MLP outputs R, t and s from the pooled features; "three": MLP_R, MLP_t, MLP_s
+    nocs_confidence: bool = False  # a per-point confidence of the NOCS (log b, detached inputs) for weighted Umeyama
     # --- couplings of the field to pose (need use_field; see LEGAU.forward) ---
     nocs_from_field: bool = False  # a second NOCS pass reads the decoded planes at the first NOCS estimate
     nocs_second_pass: bool = False  # its control: the same second pass reading the first estimate, not the field
@@ -162,6 +164,8 @@ class Config:
             raise ValueError(f"Config.n_interp must be in [1, plane_res**2 = {self.n_local}], got {self.n_interp}")
         if len(self.gaussian_grid) != 3 or min(self.gaussian_grid) < 1:
             raise ValueError(f"Config.gaussian_grid must be three positive counts, got {self.gaussian_grid}")
+        if self.pose_heads not in ("one", "three"):
+            raise ValueError(f"Config.pose_heads must be 'one' or 'three', got {self.pose_heads!r}")
         if self.nocs_from_field and self.nocs_second_pass:
             raise ValueError(
                 "Config.nocs_from_field and nocs_second_pass are two inputs of one second pass: choose one"
@@ -737,6 +741,28 @@ class NOCSHead(nn.Module):
         return nocs + self.second(torch.cat([point_tokens, point_feats, f], -1))
 
 
+class NOCSConfidence(nn.Module):
+    """How far each point's NOCS can be trusted: log b per point, for the confidence-weighted Umeyama.
+
+    Not in the paper (its pose comes from the regression head alone). forward(point_tokens (B, N, C),
+    point_feats (B, N, C)) -> log_b (B, N), an MLP on the NOCS head's own inputs, detached: it is trained by
+    `losses.confidence_loss` (the Laplace NLL of the NOCS error) and by nothing else, so the trunk, the NOCS and
+    the pose learn exactly as without it (its gradient is also clipped on its own, train.clip_gradients). Its last
+    layer starts at zero with the bias at log(0.05): every point starts at b = 0.05 NOCS units, about the
+    untrained error, so the first NLL steps are small. `geometry.weighted_pose_from_nocs` weighs a point by
+    exp(-2 log b) = 1 / b^2.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.mlp = mlp([2 * cfg.width, cfg.head_hidden, 1])
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.constant_(self.mlp[-1].bias, math.log(0.05))
+
+    def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([point_tokens, point_feats], -1).detach())[..., 0]
+
+
 class PoseHead(nn.Module):
     """Rotation (6D), translation and size from concat[MLP(tokens), MLP(NOCS), MLP(points)].
 
@@ -773,9 +799,15 @@ class PoseHead(nn.Module):
         self.from_tokens = mlp([cfg.width, H, 2 * H], norm=False)
         self.from_nocs = mlp([3, H, 2 * H], norm=False)
         self.from_points = mlp([3, H, 2 * H], norm=False)
-        self.out = mlp([4 * H, 2 * H, 12])
-        nn.init.zeros_(self.out[-1].weight[6:])
-        nn.init.zeros_(self.out[-1].bias[6:])
+        if cfg.pose_heads == "one":
+            self.out = mlp([4 * H, 2 * H, 12])
+            nn.init.zeros_(self.out[-1].weight[6:])
+            nn.init.zeros_(self.out[-1].bias[6:])
+        else:  # the paper's MLP_R, MLP_t, MLP_s: each its own hidden layer on the pooled features
+            self.out_R, self.out_t, self.out_s = mlp([4 * H, 2 * H, 6]), mlp([4 * H, 2 * H, 3]), mlp([4 * H, 2 * H, 3])
+            for m in (self.out_t, self.out_s):
+                nn.init.zeros_(m[-1].weight)
+                nn.init.zeros_(m[-1].bias)
         self.register_buffer("rot6d_identity", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), persistent=False)
         if cfg.pose_reads_field:
             g = self.FIELD_READ
@@ -799,8 +831,10 @@ class PoseHead(nn.Module):
             c = self.read_centres.expand(len(psi), -1, -1)
             g = F.silu(self.from_field(torch.cat([psi, c], -1)))  # (B, 64, 2H)
             pooled = pooled + self.field_mix(torch.cat([g.amax(1), g.mean(1)], -1))
-        raw = self.out(pooled)  # (B, 12)
-        return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
+        if hasattr(self, "out"):
+            raw = self.out(pooled)  # (B, 12)
+            return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
+        return self.out_R(pooled) + self.rot6d_identity, self.out_t(pooled), self.out_s(pooled)
 
 
 # --------------------------------------------------------------------------------------------------
@@ -827,6 +861,7 @@ class LEGAUOutput:
     opacities: torch.Tensor | None = None  # (B, K) in (0, 1)
     colors: torch.Tensor | None = None  # (B, K, 3) in (0, 1)
     features: torch.Tensor | None = None  # (B, K, C_f); None also when semantic_features is off
+    nocs_log_b: torch.Tensor | None = None  # (B, N) log of each point's NOCS error scale (Config.nocs_confidence)
     extras: dict = field(default_factory=dict)  # anything else a caller asked to inspect
 
 
@@ -908,6 +943,8 @@ class LEGAU(nn.Module):
         self.gaussians = GaussianDecoder(cfg) if cfg.use_field else None
         self.nocs_head = NOCSHead(cfg)
         self.pose_head = PoseHead(cfg)
+        self.nocs_confidence = NOCSConfidence(cfg) if cfg.nocs_confidence else None  # built last: the others'
+        # initialisation draws the same numbers with it or without it
 
     def train(self, mode: bool = True) -> LEGAU:
         super().train(mode)
@@ -967,6 +1004,8 @@ class LEGAU(nn.Module):
             local_index=centre_idx,
             extras=extras,
         )
+        if self.nocs_confidence is not None:
+            out.nocs_log_b = self.nocs_confidence(point_tokens, point_feats)
         if self.field is not None:
             out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
         if self.field is not None and field_rows != 0:

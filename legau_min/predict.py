@@ -49,7 +49,7 @@ class Prediction:
     R: np.ndarray  # (3, 3) rotation, canonical to camera (x_cam = R x + t)
     t: np.ndarray  # (3,) metres, camera frame: the bounding-box centre
     size: np.ndarray  # (3,) metres, bounding-box side lengths
-    pose_from: str  # "head" (regressed) or "nocs" (NOCS + RANSAC Umeyama)
+    pose_from: str  # the estimator used (estimators.POSE_FROM): "head" (regressed), "nocs" (RANSAC Umeyama), ...
     nocs: np.ndarray  # (N, 3) predicted NOCS of the sampled points, ~[0, 1]
     points: np.ndarray  # (N, 3) camera-frame metres, the sampled back-projected points
     uv: np.ndarray  # (N, 2) their continuous pixel coordinates (pixel centre i + 0.5)
@@ -227,13 +227,14 @@ def load_model(model_or_path):
 
 
 @torch.no_grad()
-def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head", seed: int = 0,
+def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "auto", seed: int = 0,
             check_principal_point: bool = True, refine=0, point_mask=None) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of the object in one RGB-D crop (see the module docstring).
 
     model: a LEGAU module or a checkpoint path; rgb (H, W, 3) uint8 or float [0, 1]; depth (H, W) metres (0 or
     NaN = no measurement); mask (H, W) bool; K (3, 3) crop intrinsics; category: a registry name.
-    pose_from: "head" or "nocs". seed: which points are drawn (and the RANSAC of pose_from="nocs").
+    pose_from: one of estimators.POSE_FROM ("head", "nocs", "nocs_weighted", "fused") or "auto", what the checkpoint
+    records (estimators.py). seed: which points are drawn (and the RANSAC of pose_from="nocs").
     check_principal_point: see check_inputs (predict_frame turns it off for the crops it makes).
     refine: test-time refinement through the field (refine.refine_pose: the crop's own Gaussians rendered at the
     pose and matched to the crop): N steps, a refine.RefineConfig, or "auto" (the checkpoint's recommendation,
@@ -242,13 +243,14 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     predict_frame passes the pixels its sensor filter kept, while the mask still frames the crop and is what
     refinement compares with).
     """
-    from .geometry import pose_from_nocs
-
-    if pose_from not in ("head", "nocs"):
-        raise BadInput(f"pose_from must be 'head' or 'nocs', got {pose_from!r}")
+    from .estimators import check_pose_from, estimate_pose, resolve_pose_from
     from .refine import resolve_refine
 
+    if pose_from != "auto":
+        check_pose_from(pose_from)
     model = load_model(model)
+    pose_from = resolve_pose_from(pose_from, model)
+    check_pose_from(pose_from, model.cfg)
     refine = resolve_refine(refine, model)  # 0 or a RefineConfig
     rgb, depth, mask, K, cid = check_inputs(rgb, depth, mask, K, category, check_principal_point)
     pool = mask if point_mask is None else np.asarray(point_mask, bool) & mask
@@ -256,11 +258,9 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "head
     batch = _crop_batch(rgb, pts[None], uv[None], cid)
     out = outputs_to_cpu(model(batch_to(batch, module_device(model))))  # the model may sit on a GPU
     nocs = out.nocs[0].double().numpy()
-    if pose_from == "head":
-        R, t, size = (x[0].double().numpy() for x in (out.rotation, out.translation, out.size))
-    else:
-        # NOCS live in the unit cube; an untrained or unsure head may step outside it, which the fit rejects
-        R, t, size, _, _ = pose_from_nocs(np.clip(nocs, 0.0, 1.0), pts, seed=seed)
+    head = tuple(x[0].double().numpy() for x in (out.rotation, out.translation, out.size))
+    log_b = None if out.nocs_log_b is None else out.nocs_log_b[0].double().numpy()
+    R, t, size = estimate_pose(pose_from, head, nocs, pts, log_b, seed=seed)
     refined = False
     if refine:
         from .refine import refine_pose
@@ -458,7 +458,7 @@ def frame_inputs(rgb, depth, mask, K, depth_scale: float = 1.0, instance: int | 
 
 
 def predict_frame(model, rgb, depth, mask, K, category: str, *, depth_scale: float = 1.0,
-                  instance: int | None = None, k_convention: str = "opencv", pose_from: str = "head", seed: int = 0,
+                  instance: int | None = None, k_convention: str = "opencv", pose_from: str = "auto", seed: int = 0,
                   crop_size: int = 64, context: float = CROP_CONTEXT, refine=0, robust: bool = True) -> Prediction:  # fmt: skip
     """Pose, size, NOCS and Gaussians of one object in a full RGB-D frame.
 
@@ -747,8 +747,9 @@ def main(argv=None) -> int:
     ap.add_argument("--data", default=None, help="or: a dataset root (default data_samples/legau_samples) and --index")
     ap.add_argument("--split", default="val", help="with --data: the split (default %(default)s)")
     ap.add_argument("--index", type=int, default=0, help="with --data: the sample's index (default %(default)s)")
-    ap.add_argument("--pose-from", default="head", choices=["head", "nocs"],
-                    help="the regressed pose (default) or NOCS + RANSAC Umeyama")  # fmt: skip
+    ap.add_argument("--pose-from", default="auto",
+                    help="head (regressed), nocs (RANSAC Umeyama on the NOCS), nocs_weighted, fused (the NOCS "
+                         "confidences; estimators.py) or auto, what the checkpoint records (default %(default)s)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="which points are drawn, and the RANSAC's seed (default 0)")
     ap.add_argument("--refine", type=refine_arg, default=0,
                     help="test-time refinement steps N through the field, or 'auto': the checkpoint's recommended "
@@ -763,6 +764,10 @@ def main(argv=None) -> int:
     check_writable_dir(a.out, "--out")  # before the work: a bad output path fails now, and leaves nothing
     if a.json:
         check_writable_file(a.json, "--json")
+    if a.pose_from != "auto":
+        from .estimators import check_pose_from
+
+        check_pose_from(a.pose_from)  # a typo is answered before the checkpoint is read
     torch.set_num_threads(1)
     device = resolve_device(a.device)
     # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it

@@ -71,9 +71,12 @@ from .files import atomic_write, check_writable_dir, check_writable_file
 from .losses import (
     FIELD_TERMS,
     LossWeights,
+    _check_sym,
+    confidence_loss,
     depth_loss,
     feature_loss,
     features_geometry,
+    nocs_error,
     nocs_loss,
     pose_losses,
     rgb_losses,
@@ -369,9 +372,22 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
     on_object = None if on_object is None or bool(on_object.all()) else on_object
     terms = {
         "nocs": nocs_loss(out.nocs, b.nocs, b.sym, on_object, beta=tc.weights.nocs_beta),
-        # translation and size in canonical units (see the module docstring): scale = each object's diagonal
-        **pose_losses(out.rot6d, out.translation, out.size, b.R, b.t, b.size, b.sym, scale=b.scale),
+        # translation and size divided by one length (LossWeights.pose_length) or, with None, each object's diagonal
+        **pose_losses(
+            out.rot6d if w.rotation_form == "6d" else out.rotation,
+            out.translation,
+            out.size,
+            b.R,
+            b.t,
+            b.size,
+            b.sym,
+            scale=b.scale if w.pose_length is None else w.pose_length,
+            rotation_form=w.rotation_form,
+        ),
     }
+    if out.nocs_log_b is not None:  # Config.nocs_confidence: the Laplace NLL of the (detached) NOCS error
+        err = nocs_error(out.nocs.detach(), b.nocs, _check_sym(b.sym, len(b)).to(b.nocs.device), on_object)
+        terms["nocs_conf"] = confidence_loss(out.nocs_log_b, err, on_object)
     if "nocs_first" in out.extras:  # Config.nocs_from_field: both passes supervised, the mean keeps the weight
         first = nocs_loss(out.extras["nocs_first"], b.nocs, b.sym, on_object, beta=tc.weights.nocs_beta)
         terms["nocs"] = 0.5 * (terms["nocs"] + first)
@@ -422,6 +438,9 @@ def make_optimizer(model: LEGAU, tc: TrainConfig) -> torch.optim.AdamW:
 
 FIELD_MODULES = ("gaussians",)
 """Top-level modules trained only by the rendered terms: the Gaussian decoder (clipped on its own)."""
+OWN_CLIP = ("nocs_confidence",)
+"""Top-level modules whose gradient is clipped on its own and left out of the others' norm: the NOCS confidence
+reads detached inputs, so the rest of the network trains exactly as without it."""
 SHARED_TRUNK = ("local", "text", "group_embed", "blocks", "norm")
 """Top-level modules every loss reaches: `bench-train --grad-shares` measures each term's gradient there."""
 
@@ -440,12 +459,14 @@ def clip_gradients(model: LEGAU, tc: TrainConfig) -> dict:
     """
     clip = tc.grad_clip if tc.grad_clip > 0 else float("inf")
     field_p = _params_of(model, FIELD_MODULES)
-    rest = [p for p in model.parameters() if p.requires_grad and all(p is not q for q in field_p)]
+    own = _params_of(model, OWN_CLIP)
+    rest = [p for p in model.parameters() if p.requires_grad and all(p is not q for q in field_p + own)]
+    extra = {"confidence": float(torch.nn.utils.clip_grad_norm_(own, clip))} if own else {}
     if not (tc.clip_per_branch and field_p):
-        return {"all": float(torch.nn.utils.clip_grad_norm_(rest + field_p, clip))}
+        return {"all": float(torch.nn.utils.clip_grad_norm_(rest + field_p, clip)), **extra}
     n_rest = torch.nn.utils.clip_grad_norm_(rest, clip)
     n_field = torch.nn.utils.clip_grad_norm_(field_p, clip)
-    return {"all": float(torch.sqrt(n_rest**2 + n_field**2)), "field": float(n_field)}
+    return {"all": float(torch.sqrt(n_rest**2 + n_field**2)), "field": float(n_field), **extra}
 
 
 def train_step(model, opt, data: TrainData, step: int, tc: TrainConfig, timings: dict | None = None) -> dict:

@@ -112,7 +112,7 @@ def test_bad_shapes_and_category(model, sample):
         predict(model, **args(sample, **s), category="bottle")
     with pytest.raises(ValueError, match=r"in \[0, 1\]"):
         predict(model, **args(sample, rgb=sample["rgb"].astype(np.float32)), category="bottle")
-    with pytest.raises(ValueError, match="pose_from"):
+    with pytest.raises(ValueError, match="pose-from"):
         predict(model, **args(sample), category="bottle", pose_from="icp")
 
 
