@@ -962,6 +962,10 @@ def main(argv=None) -> int:
             raise MissingFile(f"{root} has no {split} split ({root / split / 'meta.json'} is missing); {fix}")
     out = Path(a.out)
     runs = Path(a.runs) if a.runs else out / "runs"
+    from .files import check_writable_dir
+
+    check_writable_dir(out, "--out")  # before any run: a study's summary must have somewhere to go
+    check_writable_dir(runs, "--runs")
     n_test = json.loads((test_data / a.split / "meta.json").read_text()).get("n_samples")
     study = {"config": a.config, "data": str(data), "test_data": str(test_data), "split": a.split, "n_test": n_test,
              "steps": a.steps,

@@ -271,6 +271,9 @@ def train_main(argv=None) -> int:
     ap.add_argument("--max-samples", type=int, default=None, help="use at most this many training samples")
     ap.add_argument("--probe", action="store_true", help="run the probe afterwards (needs the data's val split)")
     a = ap.parse_args(argv)
+    from .files import check_writable_file
+
+    check_writable_file(a.out, "--out")  # before the training, not when it saves
     torch.set_num_threads(a.threads)
     cfg = PretrainConfig(
         steps=a.steps, batch=a.batch, lr=a.lr, seed=a.seed, pca_dim=a.pca_dim, encoder=EncoderConfig(seed=a.seed)

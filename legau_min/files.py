@@ -43,8 +43,11 @@ def _existing_ancestor(path: Path) -> Path:
 
 
 def check_writable_dir(folder, option: str) -> None:
-    """BadInput now, before any work, unless `folder` is (or can be created as) a writable directory. Nothing
-    is created: a run that fails later leaves no empty folder behind."""
+    """BadInput now, before any work, unless `folder` is (or can be created as) a writable directory.
+
+    The permission bits are not enough: root passes `os.access` everywhere, and a pseudo file system (/proc,
+    /sys) or a read-only mount refuses a new folder whatever the bits say. So a probe folder is made in the
+    nearest existing ancestor and removed at once; a run that fails later leaves no empty folder behind."""
     from .errors import BadInput
 
     folder = Path(folder)
@@ -55,6 +58,17 @@ def check_writable_dir(folder, option: str) -> None:
         raise BadInput(f"{option} {folder}: {base} is a file, so the folder cannot be made there")
     if not os.access(base, os.W_OK | os.X_OK):
         raise BadInput(f"{option} {folder}: {base} is not writable; choose a folder you can write to")
+    try:
+        probe = tempfile.mkdtemp(dir=base, prefix=".legau_probe.")
+    except OSError as e:
+        raise BadInput(
+            f"{option} {folder}: the file system at {base} refuses a new folder ({e.strerror or type(e).__name__}); "
+            f"choose a folder on a writable disk, e.g. ./legau_out"
+        ) from None
+    try:
+        os.rmdir(probe)
+    except OSError:
+        pass  # made but not removable: the write test passed; a hidden empty probe folder is left
 
 
 def check_writable_file(path, option: str) -> None:
