@@ -41,6 +41,7 @@ COMMANDS = {
         "tune_pose_main",
         "choose the pose estimator (--pose-from) on val and record it in the checkpoint (--pose-from auto)",
     ),
+    "bench-pose": ("legau_min.estimators", "bench_pose_main", "time per crop of each pose estimator (--pose-from)"),
     "bench-robust": (
         "legau_min.robust_bench",
         "main",

@@ -145,3 +145,41 @@ def tune_pose_main(argv=None) -> int:
             torch.save(blob, f)
         print(f"wrote the choice into {a.checkpoint}: `--pose-from auto` = {best}")
     return 0
+
+
+def bench_pose_main(argv=None) -> int:
+    """`python -m legau_min bench-pose`: the time per crop of each estimator (a batch of one, the model's forward
+    included, medians over held-out crops after a warm-up each)."""
+    import statistics
+
+    import numpy as np
+    import torch
+
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
+    from .data import SAMPLES_DIR, LegauDataset
+    from .errors import check_int
+    from .evaluate import predict_batch
+
+    ap = ArgumentParser(prog="python -m legau_min bench-pose", description=bench_pose_main.__doc__)
+    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
+    ap.add_argument("--crops", type=int, default=20, help="held-out crops timed one by one (default %(default)s)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    a = ap.parse_args(argv)
+    check_int(a.crops, "--crops", 1)
+    check_int(a.threads, "--threads", 1)
+    torch.set_num_threads(a.threads)
+    model, _ = load_checkpoint(a.checkpoint)
+    ds = LegauDataset(SAMPLES_DIR, "val")
+    idx = np.linspace(0, len(ds) - 1, a.crops).round().astype(np.int64)
+    names = [n for n in POSE_FROM if model.cfg.nocs_confidence or n not in NEEDS_CONFIDENCE]
+    print(f"{a.checkpoint}, {a.threads} thread(s); medians over {a.crops} held-out crops, after one warm-up each")
+    for name in names:
+        times = []
+        for i in idx:
+            b = ds.batch([int(i)])
+            predict_batch(model, b, name)  # warm-up
+            t0 = time.perf_counter()
+            predict_batch(model, b, name)
+            times.append(time.perf_counter() - t0)
+        print(f"pose from {name:<13} {1000 * statistics.median(times):6.1f} ms per crop")
+    return 0

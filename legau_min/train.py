@@ -730,7 +730,7 @@ def grad_shares(model: LEGAU, data: TrainData, tc: TrainConfig, steps=range(5)) 
 
     def norm(loss):
         g = torch.autograd.grad(loss, trunk, retain_graph=True, allow_unused=True)
-        return g, float(torch.sqrt(sum((x.double() ** 2).sum() for x in g if x is not None)))
+        return g, math.sqrt(float(sum((x.double() ** 2).sum() for x in g if x is not None)))
 
     for step in steps:
         idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
@@ -738,6 +738,7 @@ def grad_shares(model: LEGAU, data: TrainData, tc: TrainConfig, steps=range(5)) 
         dev = module_device(model)
         b, feats, targets = b.to(dev), feats.to(dev), targets.to(dev)
         terms = loss_terms(model, b, feats, targets, views, tc)
+        terms.pop("nocs_conf", None)  # the NOCS confidence's NLL reaches only its own head (detached inputs): no share
         pose = sum(factors[k] * v for k, v in terms.items() if k not in FIELD_TERMS)
         render = [factors[k] * v for k, v in terms.items() if k in FIELD_TERMS]
         for k, v in terms.items():

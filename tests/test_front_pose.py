@@ -258,3 +258,11 @@ def test_the_choice_rule_and_auto_read_what_tune_pose_records(tmp_path, capsys):
 
     with pytest.raises(BadInput, match="never for choosing"):
         tune_pose_main(["--checkpoint", str(path), "--split", "test"])
+
+
+def test_bench_pose_times_every_estimator_the_checkpoint_supports(capsys, tiny_ckpt):
+    from legau_min.estimators import bench_pose_main
+
+    assert bench_pose_main(["--checkpoint", str(tiny_ckpt), "--crops", "2"]) == 0
+    out = capsys.readouterr().out
+    assert "pose from head" in out and "pose from nocs " in out and "fused" not in out  # no confidences in it
