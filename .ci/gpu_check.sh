@@ -6,7 +6,7 @@
 #   3. torchrun on the GPU (the NCCL path), 20 steps;
 #   4. tests/test_devices.py: a GPU-trained model evaluated on the CPU, bench-train's peak memory, and the
 #      gsplat-vs-torch agreement (skipped without gsplat, which compiles its CUDA code on first use: minutes).
-# The README's "Training at the paper's scale" table takes the numbers it prints.
+# data_samples/results/paper_scale.md's table takes the numbers it prints.
 set -euo pipefail
 OUT=${OUT:-gpu_check_out}
 mkdir -p "$OUT"

@@ -42,7 +42,7 @@ def resolve_device(name: str = "auto") -> torch.device:
     if not cuda_available():
         why = (
             f"this torch ({torch.__version__}) is a CPU-only build; install a CUDA build (README, "
-            "'Training at the paper's scale')"
+            "'Installing torch'; data_samples/results/paper_scale.md)"
             if torch.version.cuda is None
             else "no GPU is visible (check nvidia-smi and CUDA_VISIBLE_DEVICES)"
         )
