@@ -37,11 +37,11 @@ COMMANDS = {
         "choose test-time refinement on val and record it in the checkpoint (--refine auto)",
     ),
     "tune-pose": (
-        "legau_min.estimators",
+        "legau_min.evaluate",
         "tune_pose_main",
         "choose the pose estimator (--pose-from) on val and record it in the checkpoint (--pose-from auto)",
     ),
-    "bench-pose": ("legau_min.estimators", "bench_pose_main", "time per crop of each pose estimator (--pose-from)"),
+    "bench-pose": ("legau_min.model_bench", "bench_pose_main", "time per crop of each pose estimator (--pose-from)"),
     "bench-robust": (
         "legau_min.robust_bench",
         "main",

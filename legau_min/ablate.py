@@ -72,7 +72,8 @@ ARMS = {
     "no_text": Arm("no text embedding (mean size only)", model={"use_text": False}),
     "text_cross1": Arm("the paper's cross-attention to one text token", model={"text_mode": "cross1"}),
     "no_render": Arm("field tokens kept, no field losses", train={"render_objects": 0, "field_samples": 0}),
-    # couplings of the field to pose (issue: does the field help pose?)
+    # couplings of the field to pose (issue: does the field help pose?); the three model switches build the
+    # rejected variants of variants.py (train builds every arm's model with variants.build_model)
     "geometry_to_trunk": Arm(
         "rendered depth and silhouette reach the trunk at 0.1 (colour stays at 0.01)",
         weights={"geometry_to_trunk": 0.1},

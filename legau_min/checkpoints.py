@@ -19,6 +19,7 @@ from .encoder import ConvEncoder, EncoderConfig, freeze
 from .errors import BadFile, BadInput
 from .files import atomic_write, read_tagged
 from .model import LEGAU, Config
+from .variants import build_model
 
 CKPT_FORMAT = "legau_min.checkpoint"
 CKPT_VERSION = 3  # bump when the file layout or the model changes: older files then fail to load with a clear message
@@ -111,7 +112,7 @@ def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, d
     enc = None
     if blob.get("encoder_config") is not None:
         enc = freeze(ConvEncoder(config_from_dict(EncoderConfig, blob["encoder_config"], "encoder config", path)))
-    model = LEGAU(cfg, image_encoder=enc)
+    model = build_model(cfg, image_encoder=enc)  # a variant's file builds its variant (variants.py)
     try:
         model.load_state_dict(strip_module_prefix(blob["state_dict"]))  # a DDP-saved file too
     except RuntimeError as e:

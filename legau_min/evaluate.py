@@ -784,3 +784,61 @@ def tune_refine_main(argv=None) -> int:
             torch.save(blob, f)
         print(f"wrote the recommendation into {a.checkpoint}: `--refine auto` = {best}")
     return 0
+
+
+def tune_pose_main(argv=None) -> int:
+    """`python -m legau_min tune-pose`: score every estimator the checkpoint supports on the val split and (--write)
+    record the chosen one in the checkpoint, for `--pose-from auto`."""
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint, read_checkpoint
+    from .data import LegauDataset
+    from .estimators import NEEDS_CONFIDENCE, POSE_FROM, RECORD_KEY, RULE, choose
+
+    ap = ArgumentParser(prog="python -m legau_min tune-pose", description=tune_pose_main.__doc__)
+    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
+    ap.add_argument("--data", default="data/legau_small", help="dataset with the split (default %(default)s)")
+    ap.add_argument("--split", default="val", help="choose on this split (default %(default)s; never test)")
+    ap.add_argument("--json", default=None, help="also write the table's numbers here")
+    ap.add_argument("--write", action="store_true", help="record the chosen estimator in the checkpoint")
+    a = ap.parse_args(argv)
+    if a.split == "test":
+        raise BadInput("tune-pose chooses on val: the test split is for reporting, never for choosing")
+    if a.json:
+        from .files import check_writable_file
+
+        check_writable_file(a.json, "--json")
+    torch.set_num_threads(1)
+    model, _ = load_checkpoint(a.checkpoint)
+    ds = LegauDataset(a.data, a.split)
+    occluded = np.asarray(ds.arrays["occluded"]) > 0
+    names = [n for n in POSE_FROM if model.cfg.nocs_confidence or n not in NEEDS_CONFIDENCE]
+    print(f"{a.checkpoint} on the {len(ds)} {a.split} samples of {a.data}, 1 thread")
+    print("| pose from | 5deg2cm | 10deg5cm | IoU75 | camera | laptop | mug (handle visible) | occluded | s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    results = {}
+    for name in names:
+        t0 = time.perf_counter()
+        res = evaluate_indices(model, ds, np.arange(len(ds)), name, None, 32, None, 0, False)
+        o, pc, per = res["overall"], res["per_category"], res["per_sample"]
+        ok = (per["rot_deg"] < 5) & (per["trans_cm"] < 2)
+        results[name] = r = {"5deg2cm": o["5deg2cm"], "10deg5cm": o["10deg5cm"], "IoU75": o["IoU75"],
+                             "fronts": {g: pc[g]["5deg2cm"] for g in ("camera", "laptop", "mug (handle visible)")
+                                        if g in pc},
+                             "occluded_5deg2cm": float(ok[occluded[per["index"]]].mean()),
+                             "wall_s": time.perf_counter() - t0}  # fmt: skip
+        fr = " | ".join(f"{100 * v:.1f}" for v in r["fronts"].values())
+        print(f"| {name} | {100 * r['5deg2cm']:.1f} | {100 * r['10deg5cm']:.1f} | {100 * r['IoU75']:.1f} | {fr} | "
+              f"{100 * r['occluded_5deg2cm']:.1f} | {r['wall_s']:.0f} |", flush=True)  # fmt: skip
+    best = choose(results)
+    print(f"chosen: {best} ({RULE})")
+    record = {"chosen": best, "rule": RULE, "chosen_on": f"{a.split} split of {a.data} ({len(ds)} samples)",
+              "candidates": results}  # fmt: skip
+    if a.json:
+        with atomic_write(a.json, "w") as f:
+            f.write(json.dumps(record, indent=1) + "\n")
+    if a.write:
+        blob = read_checkpoint(a.checkpoint)
+        blob[RECORD_KEY] = json.loads(json.dumps(record))
+        with atomic_write(a.checkpoint) as f:
+            torch.save(blob, f)
+        print(f"wrote the choice into {a.checkpoint}: `--pose-from auto` = {best}")
+    return 0

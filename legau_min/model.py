@@ -19,6 +19,10 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     9. LEGAU                           the module that wires 3-8 together
     10. input checks                   check_batch: what a batch must hold, each mistake named
 
+Variants that a study tried and rejected (couplings of the field to pose, the observed points in the planes) are
+not here: they are subclasses in variants.py, whose `build_model(cfg)` builds any Config; only their switches stay
+in Config, off, so that checkpoints can name them.
+
 References: LEGAU (the paper); VGGT (alternating attention, qk-norm, LayerScale);
 EG3D (triplanes); DiT (adaLN conditioning); PointNet / PointNet++ (point encoder, farthest point
 sampling, grouping, inverse-distance feature propagation); Zhou et al. 2019 (6D rotations); GPV-Pose
@@ -98,7 +102,7 @@ class Config:
     semantic_features: bool = True  # ablation: False = no per-Gaussian feature channels (no feature loss)
     feature_dim: int = 16  # C_f, feature channels per Gaussian; must equal the FeaturePCA width of the targets
     decoder_hidden: int = 64  # hidden width of the Gaussian attribute MLP
-    field_from_points: bool = False  # observed points projected into the decoded planes (measured: no gain)
+    field_from_points: bool = False  # a variant, in variants.py; off: no measurable gain on val over 2 seeds (field.md)
     offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
     scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
     init_opacity: float = 0.1  # opacity at initialisation (mostly transparent)
@@ -111,10 +115,10 @@ class Config:
     pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
     pose_heads: str = "one"  # "one": one MLP outputs R, t and s from the pooled features; "three": MLP_R, MLP_t, MLP_s
     nocs_confidence: bool = False  # a per-point confidence of the NOCS (log b, detached inputs) for weighted Umeyama
-    # --- couplings of the field to pose (need use_field; see LEGAU.forward) ---
-    nocs_from_field: bool = False  # a second NOCS pass reads the decoded planes at the first NOCS estimate
-    nocs_second_pass: bool = False  # its control: the same second pass reading the first estimate, not the field
-    pose_reads_field: bool = False  # the pose head reads the decoded planes over the whole cube, hidden side too
+    # --- couplings of the field to pose (the field ones need use_field; data_samples/results/couplings.md) ---
+    nocs_from_field: bool = False  # a variant, in variants.py; off: no pose gain over 2 seeds (5deg2cm -1.0 points)
+    nocs_second_pass: bool = False  # a variant, in variants.py (nocs_from_field's control); off: 5deg2cm -2.2 points
+    pose_reads_field: bool = False  # a variant, in variants.py; off: no pose gain over 2 seeds (5deg2cm -1.3 points)
 
     @property
     def n_local(self) -> int:
@@ -137,7 +141,7 @@ class Config:
 
     @classmethod
     def small(cls, **kw) -> Config:
-        """The CPU training default (the field defaults): width 64, 4 blocks, 3 x 8 x 8 planes, K = 1728."""
+        """The CPU training default (the field defaults): width 64, 4 blocks, 3 x 8 x 8 planes, K = 16^3 = 4,096."""
         return cls(**kw)
 
     @classmethod
@@ -180,6 +184,16 @@ class Config:
                 f"Config.gaussian_grid {tuple(self.gaussian_grid)} is finer than two Gaussians per decoded texel "
                 f"(planes {self.plane_res} x {f} = {self.plane_res * f} texels): raise plane_upsample or coarsen the grid"
             )
+
+
+VARIANT_SWITCHES = ("nocs_from_field", "nocs_second_pass", "pose_reads_field", "field_from_points")
+"""Config switches of the rejected variants: LEGAU refuses them, variants.build_model builds them."""
+
+
+def variant_switches(cfg: Config) -> list[str]:
+    """The VARIANT_SWITCHES on in cfg that change the model: field_from_points only with the field (without it there
+    is no decoder to write into; the shipped no-field checkpoint was saved with it on, its default then)."""
+    return [s for s in VARIANT_SWITCHES if getattr(cfg, s) and (s != "field_from_points" or cfg.use_field)]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -442,25 +456,6 @@ def sample_triplane_grid(planes: torch.Tensor, weights: tuple) -> torch.Tensor:
     return a_xy[:, :, :, None] + a_xz[:, :, None] + a_yz[:, None]
 
 
-def project_to_planes(xyz: torch.Tensor, feats: torch.Tensor, res: int) -> torch.Tensor:
-    """Scatter-mean point features into the three planes: the inverse of `sample_triplane`'s read (ConvONet).
-
-    xyz: (B, N, 3) canonical positions in [-0.5, 0.5]^3 (outside: held at the border texel); feats: (B, N, D).
-    Returns (B, 3, res, res, D) channels last, [b, p, row j (v), column i (u)] with (u, v) = PLANE_AXES[p] as in
-    `sample_triplane`: texel (j, i) of plane p holds the mean feature of the points whose projection falls in it
-    (nearest texel), zero where none does.
-    """
-    B, N, D = feats.shape
-    cells = ((xyz + 0.5) * res).floor().long().clamp(0, res - 1)  # (B, N, 3) texel index per axis
-    out = []
-    for a, b in PLANE_AXES:
-        k = cells[..., b] * res + cells[..., a]  # (B, N): row v = axis b, column u = axis a
-        total = feats.new_zeros(B, res * res, D).scatter_add_(1, k[..., None].expand(-1, -1, D), feats)
-        count = feats.new_zeros(B, res * res).scatter_add_(1, k, torch.ones_like(k, dtype=feats.dtype))
-        out.append((total / count.clamp_min(1)[..., None]).view(B, res, res, D))
-    return torch.stack(out, 1)
-
-
 class TriplaneField(nn.Module):
     """The field embedding Phi_G: three learnable planes of R x R texels with C_F channels.
 
@@ -596,20 +591,14 @@ class GaussianDecoder(nn.Module):
     - Upsampling (LRM): the R x R refined plane tokens, projected to C_F channels, pass through
       log2(plane_upsample) `PlaneUpsample` stages (8 -> 16 texels by default) before eq. 2 reads them, and the
       grid is 16^3 (the paper: 32 x 32 planes read as they are, 131,072 Gaussians).
-    - Optionally (`field_from_points`, off by default: on val it gave no measurable gain over two seeds,
-      data_samples/results/field.md)
-      the observation in the planes (ConvONet): each observed point's features (its refined
-      token, its fused feature, its colour; a linear map to C_F) are scatter-averaged into the upsampled planes at
-      its predicted canonical position (`project_to_planes`; the NOCS head's output, without its gradient, so the
-      field's losses do not move the NOCS), spread by a 3 x 3 convolution and added. The transformer's planes
-      carry the category and what the tokens exchanged; these texels carry where this instance's surface was seen.
     - mu_k is the grid centre plus a bounded offset (not a free position), each attribute goes through a bounded
       activation, and the colour is a residual around the observed points' mean colour (the paper leaves the
       activations open).
     Training also gives the field a 3D target from the mesh (losses.shape_losses): the paper supervises it by
     rendering alone. What it returns:
 
-    forward(plane_tokens: (B, 3, R, R, C), base_colour, points) -> dict of (B, K, .) tensors:
+    forward(plane_tokens: (B, 3, R, R, C), base_colour) = attributes(planes(plane_tokens), base_colour), a dict of
+    (B, K, .) tensors:
       means (B, K, 3)      grid centre + offset, |offset| <= offset_cells cells per axis (tanh bound)
       quats (B, K, 4)      (w, x, y, z), normalize(raw + (1, 0, 0, 0)): identity at initialisation
       scales (B, K, 3)     linear, cell * (lo + (hi - lo) sigmoid(raw)), with cell the geometric-mean cell side
@@ -629,14 +618,7 @@ class GaussianDecoder(nn.Module):
     def __init__(self, cfg: Config):
         super().__init__()
         self.cfg = cfg
-        self.to_planes = nn.Sequential(nn.LayerNorm(cfg.width), nn.Linear(cfg.width, cfg.plane_channels))
-        self.upsample = nn.ModuleList(
-            PlaneUpsample(cfg.plane_channels) for _ in range(int(math.log2(cfg.plane_upsample)))
-        )
-        if cfg.field_from_points:  # the observed points' features, projected at their predicted canonical positions
-            CF = cfg.plane_channels
-            self.from_points = nn.Linear(2 * cfg.width + 3, CF)  # [refined token, fused point feature, colour]
-            self.points_context = nn.Conv2d(CF, CF, 3, padding=1)  # spreads the evidence to neighbouring texels
+        self.build_planes(cfg)
         gx, gy, gz = cfg.gaussian_grid
         axes = [(torch.arange(g) + 0.5) / g - 0.5 for g in (gx, gy, gz)]
         centres = torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).view(-1, 3)  # (K, 3)
@@ -653,30 +635,32 @@ class GaussianDecoder(nn.Module):
         if self.n_feat:
             nn.init.normal_(self.out.weight[-self.n_feat :], std=0.1)
 
+    def build_planes(self, cfg: Config) -> None:
+        """The layers of `planes`: the projection of the tokens to C_F channels and the upsampling stages. (A method
+        so that a subclass can add layers to the planes whose initialisation is drawn here, before the MLP's.)"""
+        self.to_planes = nn.Sequential(nn.LayerNorm(cfg.width), nn.Linear(cfg.width, cfg.plane_channels))
+        self.upsample = nn.ModuleList(
+            PlaneUpsample(cfg.plane_channels) for _ in range(int(math.log2(cfg.plane_upsample)))
+        )
+
     def planes(self, plane_tokens: torch.Tensor) -> torch.Tensor:
         """The decoded planes that eq. 2 reads: (B, 3, R, R, C) refined tokens -> (B, 3, R', R', C_F), channels last,
-        R' = R plane_upsample (projected to C_F, then each `PlaneUpsample` stage). The couplings read them too."""
+        R' = R plane_upsample (projected to C_F, then each `PlaneUpsample` stage)."""
         planes = self.to_planes(plane_tokens)  # (B, 3, R, R, C_F)
         for up in self.upsample:  # (B, 3, R', R', C_F) -> (B, 3, 2R', 2R', C_F), each plane on its own
             planes = up(planes)
         return planes
 
-    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None, points=None) -> dict:
+    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None) -> dict:
         """plane_tokens (B, 3, R, R, C); base_colour (B, 3) in (0, 1) or None: the colour every Gaussian starts from
-        (the observed points' mean colour, Config.colour_from_points), else grey 0.5; points (with
-        `field_from_points`): (xyz (B, N, 3) the points' predicted canonical positions, feats (B, N, 2C + 3))."""
+        (the observed points' mean colour, Config.colour_from_points), else grey 0.5."""
+        return self.attributes(self.planes(plane_tokens), base_colour)
+
+    def attributes(self, planes: torch.Tensor, base_colour: torch.Tensor | None = None) -> dict:
+        """Eq. 2 at the K grid centres of the decoded planes (B, 3, R', R', C_F), then eq. 3: the attribute MLP and
+        the activations -> the dict that `forward` returns."""
         cfg = self.cfg
-        B = plane_tokens.shape[0]
-        planes = self.planes(plane_tokens)
-        if cfg.field_from_points:
-            if points is None:
-                raise ValueError(
-                    "Config.field_from_points: GaussianDecoder needs points=(xyz, feats) (LEGAU passes them)"
-                )
-            Rf = planes.shape[2]
-            obs = project_to_planes(points[0], self.from_points(points[1]), Rf)  # (B, 3, R', R', C_F)
-            obs = self.points_context(obs.flatten(0, 1).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
-            planes = planes + obs.reshape(planes.shape)
+        B = planes.shape[0]
         psi = sample_triplane_grid(planes, (self.wx, self.wy, self.wz)).reshape(B, -1, planes.shape[-1])  # (B, K, C_F)
         raw = self.out(self.act(self.mlp(psi)))  # (B, K, 14 + C_f)
         off, q, s, o, c, f = raw.split([3, 4, 3, 1, 3, self.n_feat], -1)
@@ -707,38 +691,14 @@ class NOCSHead(nn.Module):
     forward(point_tokens (B, N, C) refined tokens interpolated to the points, point_feats (B, N, C) the
     pre-transformer fused features (skip connection: the tokens are coarse, the points are not))
     -> nocs (B, N, 3), 0.5 + MLP(.): a residual around the cube's centre (untrained, it scatters around 0.5).
-
-    With `Config.nocs_from_field` (a coupling of the field to the correspondence, the paper's "participates in
-    fusion" made concrete): `correct(nocs, point_tokens, point_feats, planes)` reads the decoded planes at each
-    point's first estimate (`sample_triplane` at nocs - 0.5, the position without its gradient: the field says
-    what the canonical shape holds there, and the correction, not the sampling position, learns from it) and adds
-    MLP([token, feature, field]) to the estimate. Its last layer starts at zero, so the untrained second pass
-    returns the first. The NOCS loss reaches the planes, and through them the trunk's plane tokens, at full weight.
-    `Config.nocs_second_pass` is its control: the same second pass, the same size and the same supervision, fed
-    the first estimate itself (nocs - 0.5, without its gradient) instead of the field, so a gain of
-    nocs_from_field over it is the field's and not the extra pass's.
     """
 
     def __init__(self, cfg: Config):
         super().__init__()
         self.mlp = mlp([2 * cfg.width, cfg.head_hidden, cfg.head_hidden, 3])
-        if cfg.nocs_from_field or cfg.nocs_second_pass:
-            extra = cfg.plane_channels if cfg.nocs_from_field else 3
-            self.second = mlp([2 * cfg.width + extra, cfg.head_hidden, cfg.head_hidden, 3])
-            nn.init.zeros_(self.second[-1].weight)
-            nn.init.zeros_(self.second[-1].bias)
 
     def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
         return 0.5 + self.mlp(torch.cat([point_tokens, point_feats], -1))
-
-    def correct(self, nocs, point_tokens, point_feats, planes=None) -> torch.Tensor:
-        """nocs (B, N, 3) first estimate; planes (B, 3, R', R', C_F) decoded, channels last, or None (the control:
-        the estimate itself is the extra input) -> nocs (B, N, 3)."""
-        if planes is None:
-            f = nocs.detach() - 0.5  # (B, N, 3)
-        else:
-            f = sample_triplane(planes.permute(0, 1, 4, 2, 3), nocs.detach() - 0.5)  # (B, N, C_F)
-        return nocs + self.second(torch.cat([point_tokens, point_feats, f], -1))
 
 
 class NOCSConfidence(nn.Module):
@@ -782,16 +742,9 @@ class PoseHead(nn.Module):
     copy. The mixed features are max- and mean-pooled over the points (order-independent) and mapped to
     12 numbers. rot6d = raw + (1, 0, 0, 0, 1, 0), the identity's 6D, so decoding never starts from a near-zero
     vector; dt and ds (network units) start at exactly zero. The model turns them into
-    t = centroid + point_scale dt and size = mean_size + point_scale ds.
-
-    With `Config.pose_reads_field` (a coupling for partial views: the field holds the whole canonical shape, the
-    points only its visible side), `field` (B, 3, R', R', C_F), the decoded planes, is read at the FIELD_READ^3
-    centres of a regular grid over the whole cube; MLP([feature, centre]) per centre is max- and mean-pooled and
-    added, through a linear layer that starts at zero, to the pooled point features. The pose loss reaches the
-    planes at full weight.
+    t = centroid + point_scale dt and size = mean_size + point_scale ds. forward = regress(pool(...)): `pool` is
+    eq. 6 pooled, (B, 4H); `regress` the output layers, eqs. 7-8.
     """
-
-    FIELD_READ = 4  # the field is read at 4^3 = 64 centres of the canonical cube
 
     def __init__(self, cfg: Config):
         super().__init__()
@@ -809,28 +762,19 @@ class PoseHead(nn.Module):
                 nn.init.zeros_(m[-1].weight)
                 nn.init.zeros_(m[-1].bias)
         self.register_buffer("rot6d_identity", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), persistent=False)
-        if cfg.pose_reads_field:
-            g = self.FIELD_READ
-            a = (torch.arange(g) + 0.5) / g - 0.5
-            centres = torch.stack(torch.meshgrid(a, a, a, indexing="ij"), -1).view(-1, 3)  # (64, 3), x slowest
-            self.register_buffer("read_centres", centres, persistent=False)
-            self.register_buffer("read_weights", interp_matrix(a, cfg.plane_res * cfg.plane_upsample), persistent=False)
-            self.from_field = mlp([cfg.plane_channels + 3, H, 2 * H], norm=False)
-            self.field_mix = nn.Linear(4 * H, 4 * H)
-            nn.init.zeros_(self.field_mix.weight)
-            nn.init.zeros_(self.field_mix.bias)
 
-    def forward(self, tokens, interp, nocs, points, field=None):
+    def forward(self, tokens, interp, nocs, points):
+        return self.regress(self.pool(tokens, interp, nocs, points))
+
+    def pool(self, tokens, interp, nocs, points) -> torch.Tensor:
+        """f_pose per point (eq. 6), max- and mean-pooled over the points: (B, 4H)."""
         f = interp @ self.from_tokens(tokens)  # (B, N, 2H)
         f = f + self.from_nocs(nocs - 0.5) + self.from_points(points)
         f = F.silu(f)  # (B, N, 2H) = SiLU(mix(concat[MLP(tokens), MLP(NOCS), MLP(points)]))
-        pooled = torch.cat([f.amax(1), f.mean(1)], -1)  # (B, 4H)
-        if field is not None:  # Config.pose_reads_field: (B, 3, R', R', C_F) decoded planes
-            W = self.read_weights
-            psi = sample_triplane_grid(field, (W, W, W)).flatten(1, 3)  # (B, 64, C_F), the whole cube
-            c = self.read_centres.expand(len(psi), -1, -1)
-            g = F.silu(self.from_field(torch.cat([psi, c], -1)))  # (B, 64, 2H)
-            pooled = pooled + self.field_mix(torch.cat([g.amax(1), g.mean(1)], -1))
+        return torch.cat([f.amax(1), f.mean(1)], -1)  # (B, 4H)
+
+    def regress(self, pooled: torch.Tensor):
+        """pooled (B, 4H) -> (rot6d (B, 6), dt (B, 3), ds (B, 3)): eqs. 7-8."""
         if hasattr(self, "out"):
             raw = self.out(pooled)  # (B, 12)
             return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
@@ -910,10 +854,16 @@ class LEGAU(nn.Module):
     With use_text the category reaches the network only through the text embedding; the size residual
     is added to the category's mean size (looked up by id, the one place the id is read). With use_text off the
     category enters only through that mean size.
+    A Config that switches on a variant (`variant_switches`) is refused here: variants.build_model builds any Config.
     """
+
+    # the classes of the decoder and heads it builds (a subclass can swap them; the order below fixes the init)
+    decoder_class, nocs_head_class, pose_head_class = GaussianDecoder, NOCSHead, PoseHead
 
     def __init__(self, cfg: Config, image_encoder: nn.Module | None = None):
         super().__init__()
+        on = variant_switches(cfg)  # a variant's parts are subclasses in variants.py
+        _check(not on or type(self) is not LEGAU, f"Config {on}: a variant; build it with variants.build_model")
         self.cfg = cfg
         if image_encoder is None:
             from .encoder import load_image_encoder
@@ -940,9 +890,9 @@ class LEGAU(nn.Module):
         self.group_embed = nn.Parameter(0.02 * torch.randn(4, C))  # planes xy, xz, yz, local tokens
         self.blocks = nn.ModuleList(AlternatingBlock(cfg) for _ in range(cfg.n_blocks))
         self.norm = nn.LayerNorm(C)
-        self.gaussians = GaussianDecoder(cfg) if cfg.use_field else None
-        self.nocs_head = NOCSHead(cfg)
-        self.pose_head = PoseHead(cfg)
+        self.gaussians = self.decoder_class(cfg) if cfg.use_field else None
+        self.nocs_head = self.nocs_head_class(cfg)
+        self.pose_head = self.pose_head_class(cfg)
         self.nocs_confidence = NOCSConfidence(cfg) if cfg.nocs_confidence else None  # built last: the others'
         # initialisation draws the same numbers with it or without it
 
@@ -986,14 +936,7 @@ class LEGAU(nn.Module):
         # NOCS and pose
         point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
         nocs = self.nocs_head(point_tokens, point_feats)
-        decoded = None  # the decoded planes, when a coupling reads them (the NOCS and pose losses reach them fully)
-        if cfg.nocs_from_field or cfg.pose_reads_field:
-            decoded = self.gaussians.planes(x[:, : 3 * M].view(B, 3, R, R, -1))
-        extras = {}
-        if cfg.nocs_from_field or cfg.nocs_second_pass:
-            extras["nocs_first"] = nocs  # (B, N, 3) the first pass; training supervises both
-            nocs = self.nocs_head.correct(nocs, point_tokens, point_feats, decoded if cfg.nocs_from_field else None)
-        rot6d, dt, ds = self.pose_head(local, interp, nocs, p, decoded if cfg.pose_reads_field else None)
+        rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
         out = LEGAUOutput(
             nocs=nocs,
             rot6d=rot6d,
@@ -1002,7 +945,6 @@ class LEGAU(nn.Module):
             size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
             local_tokens=local,
             local_index=centre_idx,
-            extras=extras,
         )
         if self.nocs_confidence is not None:
             out.nocs_log_b = self.nocs_confidence(point_tokens, point_feats)
@@ -1013,14 +955,7 @@ class LEGAU(nn.Module):
             rows = slice(0, B if field_rows is None else field_rows)
             planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
             out.extras["base_colour"] = base  # (B, 3) or None: what the decoder's colours are residuals around
-            pts = None
-            if cfg.field_from_points:  # where the points sit in the canonical frame: the NOCS, without its gradient
-                xyz = nocs.detach() - 0.5
-                feats = torch.cat([point_tokens, point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
-                pts = (xyz, feats)
-                out.extras["field_points"] = pts
-                pts = (xyz[rows], scale_grad(feats[rows], field_grad_scale))
-            for k, v in self.gaussians(planes, None if base is None else base[rows], pts).items():
+            for k, v in self.gaussians(planes, None if base is None else base[rows]).items():
                 setattr(out, k, v)
         return out
 

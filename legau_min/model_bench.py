@@ -36,6 +36,7 @@ from .devices import (
 from .errors import ArgumentParser
 from .files import atomic_write
 from .model import LEGAU, Config
+from .variants import build_model
 
 DEFAULT_BATCH = {"tiny": 2, "small": 16, "paper": 1}
 
@@ -150,7 +151,7 @@ def bench_preset(preset: str, batch_size: int, steps: int, image_encoder, profil
     device = device or torch.device("cpu")
     cfg = getattr(Config, preset)(image_encoder=image_encoder, mean_sizes=[[0.1, 0.1, 0.1]] * 6)
     torch.manual_seed(0)
-    model = LEGAU(cfg).to(device)
+    model = build_model(cfg).to(device)
     batch = batch_to(synthetic_batch(cfg, batch_size), device)
     r = dict(preset=preset, batch=batch_size, threads=torch.get_num_threads(), device=str(device))
     if device.type == "cuda":
@@ -302,4 +303,40 @@ def bench_refine_main(argv=None) -> int:
         extra = f", {1000 * (med - base):.0f} ms more than N = 0" if base is not None and n else ""
         print(f"N = {n:2d}: {1000 * med:6.0f} ms per crop alone{extra}; {1000 * per:.0f} ms per crop in a batch of "
               f"{len(batch32)}")  # fmt: skip
+    return 0
+
+
+def bench_pose_main(argv=None) -> int:
+    """`python -m legau_min bench-pose`: the time per crop of each estimator (a batch of one, the model's forward
+    included, medians over held-out crops after a warm-up each)."""
+    import numpy as np
+
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
+    from .data import SAMPLES_DIR, LegauDataset
+    from .errors import check_int
+    from .estimators import NEEDS_CONFIDENCE, POSE_FROM
+    from .evaluate import predict_batch
+
+    ap = ArgumentParser(prog="python -m legau_min bench-pose", description=bench_pose_main.__doc__)
+    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
+    ap.add_argument("--crops", type=int, default=20, help="held-out crops timed one by one (default %(default)s)")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    a = ap.parse_args(argv)
+    check_int(a.crops, "--crops", 1)
+    check_int(a.threads, "--threads", 1)
+    torch.set_num_threads(a.threads)
+    model, _ = load_checkpoint(a.checkpoint)
+    ds = LegauDataset(SAMPLES_DIR, "val")
+    idx = np.linspace(0, len(ds) - 1, a.crops).round().astype(np.int64)
+    names = [n for n in POSE_FROM if model.cfg.nocs_confidence or n not in NEEDS_CONFIDENCE]
+    print(f"{a.checkpoint}, {a.threads} thread(s); medians over {a.crops} held-out crops, after one warm-up each")
+    for name in names:
+        times = []
+        for i in idx:
+            b = ds.batch([int(i)])
+            predict_batch(model, b, name)  # warm-up
+            t0 = time.perf_counter()
+            predict_batch(model, b, name)
+            times.append(time.perf_counter() - t0)
+        print(f"pose from {name:<13} {1000 * statistics.median(times):6.1f} ms per crop")
     return 0

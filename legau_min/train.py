@@ -96,6 +96,7 @@ from .runs import (  # noqa: F401 (re-exported: train.read_log, train.export_mod
 )
 from .splat import drop_transparent
 from .splat_gsplat import BACKENDS, check_backend
+from .variants import build_model
 
 # --------------------------------------------------------------------------------------------------
 # 1. TrainConfig
@@ -342,9 +343,9 @@ def _redecode(model, out, S: int, factor: float) -> dict:
     trunk scaled by `factor` (the same values; the decoder gets its full gradient)."""
     base = out.extras["base_colour"]
     planes = scale_grad(out.plane_tokens[:S], factor)
-    pts = out.extras.get("field_points")
-    pts = None if pts is None else (pts[0][:S], scale_grad(pts[1][:S], factor))
-    return distributed.unwrap(model).gaussians(planes, None if base is None else base[:S], pts)
+    pts = out.extras.get("field_points")  # variants.PointsDecoder (Config.field_from_points) reads them too
+    pts = () if pts is None else ((pts[0][:S], scale_grad(pts[1][:S], factor)),)
+    return distributed.unwrap(model).gaussians(planes, None if base is None else base[:S], *pts)
 
 
 def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings: dict | None = None,
@@ -572,7 +573,7 @@ def _train(tc: TrainConfig, resume: bool, log, data, val, callback, ranks=None, 
 
     # model and optimiser: fresh, or exactly as last.pt left them
     torch.manual_seed(tc.seed)
-    model = LEGAU(cfg, image_encoder=encoder).to(device)
+    model = build_model(cfg, image_encoder=encoder).to(device)
     opt = make_optimizer(model, tc)
     if resume:
         model, opt = run.resume(cfg, device, lambda m: make_optimizer(m, tc))
@@ -857,7 +858,7 @@ def bench_main(argv=None) -> int:
     if a.checkpoint:
         model = load_checkpoint(a.checkpoint)[0].train()
     else:
-        model = LEGAU(tc.model_config(feature_dim=pca.out_dim), image_encoder=encoder).train()
+        model = build_model(tc.model_config(feature_dim=pca.out_dim), image_encoder=encoder).train()
     model = model.to(device)
     opt = make_optimizer(model, tc)
     what = "the paper's loss weights, one global clip" if a.paper_weights else "the training loss balance"

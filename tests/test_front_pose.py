@@ -235,8 +235,9 @@ def _batch(cfg):
 
 def test_the_choice_rule_and_auto_read_what_tune_pose_records(tmp_path, capsys):
     from legau_min.checkpoints import load_checkpoint, save_checkpoint
-    from legau_min.estimators import choose, resolve_pose_from, tune_pose_main
+    from legau_min.estimators import choose, resolve_pose_from
     from legau_min.evaluate import main as eval_main
+    from legau_min.evaluate import tune_pose_main
 
     r = {"head": {"5deg2cm": 0.70, "IoU75": 0.80}, "nocs": {"5deg2cm": 0.75, "IoU75": 0.60},
          "fused": {"5deg2cm": 0.74, "IoU75": 0.80}, "nocs_weighted": {"5deg2cm": 0.72, "IoU75": 0.81}}  # fmt: skip
@@ -261,7 +262,7 @@ def test_the_choice_rule_and_auto_read_what_tune_pose_records(tmp_path, capsys):
 
 
 def test_bench_pose_times_every_estimator_the_checkpoint_supports(capsys, tiny_ckpt):
-    from legau_min.estimators import bench_pose_main
+    from legau_min.model_bench import bench_pose_main
 
     assert bench_pose_main(["--checkpoint", str(tiny_ckpt), "--crops", "2"]) == 0
     out = capsys.readouterr().out

@@ -395,11 +395,9 @@ def test_scale_grad_keeps_the_value_and_scales_the_gradient():
 @pytest.mark.parametrize(
     "kw",
     [dict(), dict(use_field=False), dict(semantic_features=False), dict(use_text=False), dict(text_mode="cross"),
-     dict(text_mode="cross1"), dict(use_field=False, use_text=False, semantic_features=False),
-     dict(nocs_from_field=True), dict(pose_reads_field=True), dict(nocs_second_pass=True),
-     dict(use_field=False, nocs_second_pass=True)],
+     dict(text_mode="cross1"), dict(use_field=False, use_text=False, semantic_features=False)],
 )  # fmt: skip
-def test_ablations_build_and_backpropagate(kw):
+def test_ablations_build_and_backpropagate(kw):  # the variants' own: tests/test_variants.py
     m = build(make_cfg(**kw)).train()
     out = m(make_batch(2))
     loss = out.nocs.square().mean() + out.rot6d.square().mean() + out.translation.sum() + out.size.sum()
@@ -417,72 +415,6 @@ def test_ablations_build_and_backpropagate(kw):
     assert all(torch.isfinite(p.grad).all() for _, p in trainable)
     assert all(p.grad is None for p in m.image_encoder.parameters())
     assert not m.image_encoder.training  # train() leaves the frozen encoder in eval mode
-
-
-def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they_say():
-    """nocs_from_field and pose_reads_field: untrained (zero last layers) they give exactly the outputs of the
-    model without them (the same weights); once their last layers move, the NOCS correction reads the decoded
-    planes at the first estimate (checked against a bilinear read by hand), the pose head at the 4^3 centres of
-    the cube (checked against `sample_triplane` there), and the NOCS and pose losses reach the decoder's plane
-    stage, which without a coupling only the field's own losses reach."""
-    b = make_batch(2)
-    base = build(make_cfg())
-    ref = base(b)
-    for kw in (dict(nocs_from_field=True), dict(pose_reads_field=True), dict(nocs_second_pass=True)):
-        m = build(make_cfg(**kw), seed=1)
-        missing, unexpected = m.load_state_dict(base.state_dict(), strict=False)
-        assert not unexpected and missing and all(k.startswith(("nocs_head.second", "pose_head.")) for k in missing)
-        out = m(b)
-        for k in ("nocs", "rot6d", "translation", "size", "means", "opacities"):
-            assert torch.equal(getattr(out, k), getattr(ref, k)), (kw, k)
-
-    def second_pass_model(**kw):  # its second pass moved off zero; -> model, output, tokens, refined sequence
-        m = build(make_cfg(**kw), seed=2)
-        torch.nn.init.normal_(m.nocs_head.second[-1].weight, std=0.1)
-        t = m.tokens(b)
-        x = t.sequence
-        for blk in m.blocks:
-            x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
-        return m, m(b), t, m.norm(x)
-
-    # the NOCS correction, by hand: bilinear reads of the three decoded planes at the first estimate
-    m, out, t, x = second_pass_model(nocs_from_field=True)
-    first = out.extras["nocs_first"]
-    M, R = m.cfg.n_local, m.cfg.plane_res
-    planes = m.gaussians.planes(x[:, : 3 * M].view(2, 3, R, R, -1))  # (B, 3, R', R', C_F)
-    point_tokens = t.interp @ x[:, -M:]
-    for n in (0, 17, 511):
-        q = (first[1, n] - 0.5).tolist()
-        f = sum(bilinear_by_hand(planes[1, p].permute(2, 0, 1), q[a], q[c]) for p, (a, c) in
-                enumerate(((0, 1), (0, 2), (1, 2))))  # fmt: skip
-        feat = torch.cat([point_tokens[1, n], t.point_feats[1, n], f])
-        want = first[1, n] + m.nocs_head.second(feat[None])[0]
-        assert torch.allclose(out.nocs[1, n], want, atol=1e-5)
-    # the control's second pass reads the first estimate itself
-    m, out, t, x = second_pass_model(nocs_second_pass=True)
-    first = out.extras["nocs_first"]
-    point_tokens = t.interp @ x[:, -M:]
-    want = first + m.nocs_head.second(torch.cat([point_tokens, t.point_feats, first - 0.5], -1))
-    assert torch.allclose(out.nocs, want, atol=1e-5)
-    # the pose head's read positions: the grid read equals grid_sample at the 64 centres
-    m = build(make_cfg(pose_reads_field=True), seed=3)
-    ph = m.pose_head
-    field = torch.randn(2, 3, 8, 8, m.cfg.plane_channels)
-    W = ph.read_weights
-    got = sample_triplane_grid(field, (W, W, W)).flatten(1, 3)
-    want = sample_triplane(field.permute(0, 1, 4, 2, 3), ph.read_centres.expand(2, -1, -1))
-    assert ph.read_centres.shape == (64, 3) and torch.allclose(got, want, atol=1e-5)
-    # the heads' losses reach the decoder's plane stage only through a coupling
-    for kw, reached in ((dict(), False), (dict(nocs_from_field=True), True), (dict(pose_reads_field=True), True),
-                        (dict(nocs_second_pass=True), False)):  # fmt: skip
-        m = build(make_cfg(**kw), seed=4).train()
-        for mod in (getattr(m.nocs_head, "second", None), getattr(m.pose_head, "field_mix", None)):
-            if mod is not None:
-                torch.nn.init.normal_(mod[-1].weight if isinstance(mod, torch.nn.Sequential) else mod.weight, std=0.1)
-        out = m(b, field_rows=0)
-        (out.nocs.square().mean() + out.rot6d.square().mean() + out.size.sum()).backward()
-        g = m.gaussians.to_planes[1].weight.grad
-        assert (g is not None and float(g.abs().sum()) > 0) == reached, kw
 
 
 def test_precomputed_image_features_give_the_same_output(tiny):
@@ -625,32 +557,6 @@ def test_untrained_plane_upsample_is_bilinear_interpolation_at_texel_centres():
     assert torch.allclose(out[0, 1, inner, inner], want[inner, inner], atol=1e-12)
     m = LEGAU(make_cfg(plane_upsample=2))
     assert m.gaussians.wx.shape == (m.cfg.gaussian_grid[0], 2 * m.cfg.plane_res)
-
-
-def test_project_to_planes_is_a_scatter_mean_by_a_loop_and_reads_back_where_sample_triplane_reads():
-    """Each texel holds the mean of the points that fall in it (a loop over the points), on the texel layout that
-    sample_triplane reads: a constant feature projected alone into each plane is read back at the point itself."""
-    from legau_min.model import PLANE_AXES, project_to_planes
-
-    g = torch.Generator().manual_seed(2)
-    B, N, D, R = 2, 50, 3, 4
-    xyz = torch.rand(B, N, 3, generator=g, dtype=torch.float64) - 0.5
-    f = torch.randn(B, N, D, generator=g, dtype=torch.float64)
-    P = project_to_planes(xyz, f, R)
-    for b in range(B):
-        for p, (a, c) in enumerate(PLANE_AXES):
-            acc: dict = {}
-            for n in range(N):
-                i, j = (min(int((xyz[b, n, ax] + 0.5) * R), R - 1) for ax in (a, c))
-                acc.setdefault((j, i), []).append(f[b, n])
-            for j in range(R):
-                for i in range(R):
-                    want = torch.stack(acc[(j, i)]).mean(0) if (j, i) in acc else torch.zeros(D, dtype=f.dtype)
-                    assert torch.allclose(P[b, p, j, i], want)
-    one = torch.tensor([[[0.2, -0.4, 0.0]]], dtype=torch.float64)  # at a texel centre of R = 5 on every axis
-    P1 = project_to_planes(one, torch.ones(1, 1, 1, dtype=torch.float64), 5)  # (1, 3, 5, 5, 1)
-    read = sample_triplane(P1.permute(0, 1, 4, 2, 3), one)  # the three planes' values at the point, summed
-    assert torch.allclose(read, torch.full((1, 1, 1), 3.0, dtype=torch.float64))
 
 
 def test_field_rows_decodes_the_first_rows_only(tiny):
