@@ -640,7 +640,7 @@ def prediction_figure(pred: Prediction, rgb, K, truth: dict | None = None, views
         + (2 if has_g and views and views[2] is not None else 0)
     )
     true_depth = views[4] if has_g and views and len(views) > 4 else None
-    fig = Figure(figsize=(1.9 * n_cols, 2.3 if true_depth is None else 4.4))
+    fig = Figure(figsize=(2.6 * n_cols, 3.0 if true_depth is None else 5.8))
     grid = fig.subplots(1 if true_depth is None else 2, n_cols, squeeze=False)
     axes = grid[0]
     axes[0].imshow(rgb, interpolation="nearest")
@@ -698,14 +698,18 @@ def _depth_row(axes, true_depth, depth, alpha) -> None:
         shown = np.where(alpha[v] > 0.5, depth[v], np.nan)
         lo, hi = np.nanmin(true_depth[v][mask]), np.nanmax(true_depth[v][mask])
         err = np.where(mask & (alpha[v] > 0.5), np.abs(depth[v] - true_depth[v]), np.nan)
+        top = float(np.nanmax(err)) if np.isfinite(err).any() else 0.1  # the scale holds every error shown
         for title, img, kw in ((f"true depth, view {v}", np.where(mask, true_depth[v], np.nan), dict(vmin=lo, vmax=hi)),
                                (f"field's depth, view {v}", shown, dict(vmin=lo, vmax=hi)),
-                               (f"|error|, mean {np.nanmean(err):.3f}", err, dict(vmin=0, vmax=0.1, cmap="magma"))):  # fmt: skip
+                               (f"|error|, mean {np.nanmean(err):.3f}", err, dict(vmin=0, vmax=top, cmap="magma"))):  # fmt: skip
             im = axes[k].imshow(img, interpolation="nearest", **kw)
             axes[k].set_title(title, fontsize=8)
             axes[k].axis("off")
+            if k % 3 != 0:  # the shared depth scale beside the field's depth, the error's own beside the error
+                cb = axes[k].figure.colorbar(im, ax=axes[k], fraction=0.046, pad=0.02)
+                cb.ax.tick_params(labelsize=7)
+                cb.set_label("canonical units", fontsize=7)
             k += 1
-        axes[k - 1].figure.colorbar(im, ax=axes[k - 1], fraction=0.046, pad=0.02)
     for ax in axes[k:]:
         ax.axis("off")
 
@@ -715,7 +719,7 @@ def save_figure(fig, path) -> None:
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_write(path) as f:
-        fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=80)
+        fig.savefig(f, format=path.suffix.lstrip(".") or "png", dpi=100)
 
 
 # --- command line -----------------------------------------------------------------------------------------
