@@ -501,7 +501,7 @@ def weighted_pose_from_nocs(nocs, points, log_b, *, size_quantile: float = 0.99)
     """Pose and size from per-point NOCS by one Umeyama fit, each point weighted by its predicted confidence.
 
     nocs: (N, 3) NOCS in [0, 1];  points: (N, 3) camera-frame metres;  log_b: (N,) the confidence head's log b
-    (model.NOCSConfidence: the predicted scale of the point's NOCS error). Weights w = exp(-2 log b) = 1 / b^2,
+    (variants.NOCSConfidence: the predicted scale of the point's NOCS error). Weights w = exp(-2 log b) = 1 / b^2,
     the inverse of a Laplace variance 2 b^2 up to the constant, so the fit is the weighted least-squares one
     when the errors are independent; log b is shifted by its minimum first (the weights' scale cancels).
     Returns R (3, 3), t (3,) metres, size (3,) metres, scale (the box diagonal), as `pose_from_nocs`

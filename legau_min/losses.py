@@ -241,7 +241,7 @@ def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym, scale=Non
 def confidence_loss(log_b: torch.Tensor, err: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
     """The Laplace negative log-likelihood of each point's NOCS error under its predicted scale: a scalar.
 
-    log_b: (B, N) the confidence head's log b (model.NOCSConfidence); err: (B, N) the per-point symmetric L1 NOCS
+    log_b: (B, N) the confidence head's log b (variants.NOCSConfidence); err: (B, N) the per-point symmetric L1 NOCS
     error (`nocs_error`), detached: the confidence learns how wrong the NOCS is, the NOCS does not learn to look
     confident. mean(err / b + log b) is minimised at b = err's expected value, so exp(-log b) ranks the points
     by how far their NOCS can be trusted; `geometry.weighted_pose_from_nocs` weighs them by 1 / b^2 (a Laplace
@@ -499,7 +499,7 @@ class LossWeights:
     each object's diagonal (canonical units), which weighs a laptop's centimetre at a third of a mug's. 0.2 m
     is the harmonic mean of the categories' middle diagonals: the average centimetre costs what it did.
     `rotation_form` "angle" scores the decoded rotation (`rotation_angle_loss`) instead of the raw 6D output.
-    `confidence` weighs the NOCS confidences' NLL, which reaches only their own head (model.NOCSConfidence).
+    `confidence` weighs the NOCS confidences' NLL, which reaches only their own head (variants.NOCSConfidence).
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)

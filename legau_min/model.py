@@ -19,9 +19,9 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     9. LEGAU                           the module that wires 3-8 together
     10. input checks                   check_batch: what a batch must hold, each mistake named
 
-Variants that a study tried and rejected (couplings of the field to pose, the observed points in the planes) are
-not here: they are subclasses in variants.py, whose `build_model(cfg)` builds any Config; only their switches stay
-in Config, off, so that checkpoints can name them.
+Variants that a study tried and rejected (couplings of the field to pose, the observed points in the planes, the
+paper's three pose MLPs, a per-point NOCS confidence) are not here: they are subclasses in variants.py, whose
+`build_model(cfg)` builds any Config; only their switches stay in Config, off, so that checkpoints can name them.
 
 References: LEGAU (the paper); VGGT (alternating attention, qk-norm, LayerScale);
 EG3D (triplanes); DiT (adaLN conditioning); PointNet / PointNet++ (point encoder, farthest point
@@ -113,8 +113,9 @@ class Config:
     # --- heads ---
     head_hidden: int = 64  # hidden width of the NOCS head
     pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
-    pose_heads: str = "one"  # "one": one MLP outputs R, t and s from the pooled features; "three": MLP_R, MLP_t, MLP_s
-    nocs_confidence: bool = False  # a per-point confidence of the NOCS (log b, detached inputs) for weighted Umeyama
+    pose_heads: str = "one"  # one MLP outputs R, t and s; "three" (MLP_R, MLP_t, MLP_s) is a variant, in variants.py;
+    # off: no measurable change on val at 5,000 steps over 2 seeds (front_pose.md)
+    nocs_confidence: bool = False  # a variant, in variants.py; off: no measurable change over 2 seeds (front_pose.md)
     # --- couplings of the field to pose (the field ones need use_field; data_samples/results/couplings.md) ---
     nocs_from_field: bool = False  # a variant, in variants.py; off: no pose gain over 2 seeds (5deg2cm -1.0 points)
     nocs_second_pass: bool = False  # a variant, in variants.py (nocs_from_field's control); off: 5deg2cm -2.2 points
@@ -186,14 +187,17 @@ class Config:
             )
 
 
-VARIANT_SWITCHES = ("nocs_from_field", "nocs_second_pass", "pose_reads_field", "field_from_points")
-"""Config switches of the rejected variants: LEGAU refuses them, variants.build_model builds them."""
+VARIANT_SWITCHES = {"nocs_from_field": True, "nocs_second_pass": True, "pose_reads_field": True,
+                    "field_from_points": True, "pose_heads": "three", "nocs_confidence": True}  # fmt: skip
+"""Config switches of the rejected variants, each with the value that turns it on: LEGAU refuses them,
+variants.build_model builds them."""
 
 
 def variant_switches(cfg: Config) -> list[str]:
     """The VARIANT_SWITCHES on in cfg that change the model: field_from_points only with the field (without it there
     is no decoder to write into; the shipped no-field checkpoint was saved with it on, its default then)."""
-    return [s for s in VARIANT_SWITCHES if getattr(cfg, s) and (s != "field_from_points" or cfg.use_field)]
+    return [s for s, on in VARIANT_SWITCHES.items()
+            if getattr(cfg, s) == on and (s != "field_from_points" or cfg.use_field)]  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------------
@@ -701,28 +705,6 @@ class NOCSHead(nn.Module):
         return 0.5 + self.mlp(torch.cat([point_tokens, point_feats], -1))
 
 
-class NOCSConfidence(nn.Module):
-    """How far each point's NOCS can be trusted: log b per point, for the confidence-weighted Umeyama.
-
-    Not in the paper (its pose comes from the regression head alone). forward(point_tokens (B, N, C),
-    point_feats (B, N, C)) -> log_b (B, N), an MLP on the NOCS head's own inputs, detached: it is trained by
-    `losses.confidence_loss` (the Laplace NLL of the NOCS error) and by nothing else, so the trunk, the NOCS and
-    the pose learn exactly as without it (its gradient is also clipped on its own, train.clip_gradients). Its last
-    layer starts at zero with the bias at log(0.05): every point starts at b = 0.05 NOCS units, about the
-    untrained error, so the first NLL steps are small. `geometry.weighted_pose_from_nocs` weighs a point by
-    exp(-2 log b) = 1 / b^2.
-    """
-
-    def __init__(self, cfg: Config):
-        super().__init__()
-        self.mlp = mlp([2 * cfg.width, cfg.head_hidden, 1])
-        nn.init.zeros_(self.mlp[-1].weight)
-        nn.init.constant_(self.mlp[-1].bias, math.log(0.05))
-
-    def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
-        return self.mlp(torch.cat([point_tokens, point_feats], -1).detach())[..., 0]
-
-
 class PoseHead(nn.Module):
     """Rotation (6D), translation and size from concat[MLP(tokens), MLP(NOCS), MLP(points)].
 
@@ -743,7 +725,8 @@ class PoseHead(nn.Module):
     12 numbers. rot6d = raw + (1, 0, 0, 0, 1, 0), the identity's 6D, so decoding never starts from a near-zero
     vector; dt and ds (network units) start at exactly zero. The model turns them into
     t = centroid + point_scale dt and size = mean_size + point_scale ds. forward = regress(pool(...)): `pool` is
-    eq. 6 pooled, (B, 4H); `regress` the output layers, eqs. 7-8.
+    eq. 6 pooled, (B, 4H); `regress` the output layers, eqs. 7-8, which `build_output` builds (the paper's separate
+    MLP_R, MLP_t, MLP_s are a variant: variants.ThreePoseHeads).
     """
 
     def __init__(self, cfg: Config):
@@ -752,16 +735,16 @@ class PoseHead(nn.Module):
         self.from_tokens = mlp([cfg.width, H, 2 * H], norm=False)
         self.from_nocs = mlp([3, H, 2 * H], norm=False)
         self.from_points = mlp([3, H, 2 * H], norm=False)
-        if cfg.pose_heads == "one":
-            self.out = mlp([4 * H, 2 * H, 12])
-            nn.init.zeros_(self.out[-1].weight[6:])
-            nn.init.zeros_(self.out[-1].bias[6:])
-        else:  # the paper's MLP_R, MLP_t, MLP_s: each its own hidden layer on the pooled features
-            self.out_R, self.out_t, self.out_s = mlp([4 * H, 2 * H, 6]), mlp([4 * H, 2 * H, 3]), mlp([4 * H, 2 * H, 3])
-            for m in (self.out_t, self.out_s):
-                nn.init.zeros_(m[-1].weight)
-                nn.init.zeros_(m[-1].bias)
+        self.build_output(cfg)
         self.register_buffer("rot6d_identity", torch.tensor([1.0, 0.0, 0.0, 0.0, 1.0, 0.0]), persistent=False)
+
+    def build_output(self, cfg: Config) -> None:
+        """The layers of `regress`: one MLP to 12 numbers, the rows of dt and ds zero-initialised. (A method so that a
+        subclass can build other output layers, drawn here, after the pooled features' MLPs.)"""
+        H = cfg.pose_hidden
+        self.out = mlp([4 * H, 2 * H, 12])
+        nn.init.zeros_(self.out[-1].weight[6:])
+        nn.init.zeros_(self.out[-1].bias[6:])
 
     def forward(self, tokens, interp, nocs, points):
         return self.regress(self.pool(tokens, interp, nocs, points))
@@ -775,10 +758,8 @@ class PoseHead(nn.Module):
 
     def regress(self, pooled: torch.Tensor):
         """pooled (B, 4H) -> (rot6d (B, 6), dt (B, 3), ds (B, 3)): eqs. 7-8."""
-        if hasattr(self, "out"):
-            raw = self.out(pooled)  # (B, 12)
-            return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
-        return self.out_R(pooled) + self.rot6d_identity, self.out_t(pooled), self.out_s(pooled)
+        raw = self.out(pooled)  # (B, 12)
+        return raw[:, :6] + self.rot6d_identity, raw[:, 6:9], raw[:, 9:12]
 
 
 # --------------------------------------------------------------------------------------------------
@@ -805,7 +786,8 @@ class LEGAUOutput:
     opacities: torch.Tensor | None = None  # (B, K) in (0, 1)
     colors: torch.Tensor | None = None  # (B, K, 3) in (0, 1)
     features: torch.Tensor | None = None  # (B, K, C_f); None also when semantic_features is off
-    nocs_log_b: torch.Tensor | None = None  # (B, N) log of each point's NOCS error scale (Config.nocs_confidence)
+    nocs_log_b: torch.Tensor | None = None  # (B, N) log of each point's NOCS error scale: the variant
+    # Config.nocs_confidence, in variants.py; None in this model. estimators.py and train.py read it.
     extras: dict = field(default_factory=dict)  # anything else a caller asked to inspect
 
 
@@ -893,8 +875,6 @@ class LEGAU(nn.Module):
         self.gaussians = self.decoder_class(cfg) if cfg.use_field else None
         self.nocs_head = self.nocs_head_class(cfg)
         self.pose_head = self.pose_head_class(cfg)
-        self.nocs_confidence = NOCSConfidence(cfg) if cfg.nocs_confidence else None  # built last: the others'
-        # initialisation draws the same numbers with it or without it
 
     def train(self, mode: bool = True) -> LEGAU:
         super().train(mode)
@@ -946,8 +926,6 @@ class LEGAU(nn.Module):
             local_tokens=local,
             local_index=centre_idx,
         )
-        if self.nocs_confidence is not None:
-            out.nocs_log_b = self.nocs_confidence(point_tokens, point_feats)
         if self.field is not None:
             out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
         if self.field is not None and field_rows != 0:

@@ -4,9 +4,9 @@ model.py holds the model that ships. Each variant here is a switch of `model.Con
 store it, and `checkpoints.ADDED_SWITCHES` fills it in for files older than the switch) and a subclass of a part of
 model.py. `build_model(cfg)` returns the plain `model.LEGAU` when no switch is on (`model.variant_switches`) and
 `CoupledLEGAU` otherwise; everything that builds a model from a Config goes through it (training, checkpoint loading,
-the benches), so a checkpoint of a variant still loads, and the ablation's arms `nocs_from_field`, `nocs_second_pass`
-and `pose_reads_field` (ablate.ARMS, trained by train.train) still train. What each is, and what the study found
-(data_samples/results/):
+the benches), so a checkpoint of a variant still loads, and the ablation's arms `nocs_from_field`, `nocs_second_pass`,
+`pose_reads_field`, `front` and `no_field_front` (ablate.ARMS, trained by train.train) still train. What each is, and
+what the study found (data_samples/results/):
 
 - `nocs_from_field` (`SecondPassNOCSHead`): a second NOCS pass reads the decoded planes at each point's first estimate
   and corrects it. Screened at 1,200 steps on val, two seeds (couplings.md, screening_1200.md): 5deg2cm -1.0 points
@@ -19,17 +19,28 @@ and `pose_reads_field` (ablate.ARMS, trained by train.train) still train. What e
   the decoded planes at their predicted NOCS (ConvONet). At 800 steps on val over two seeds (field.md), the means
   differ by less than two seeds of one arm do (with it against without: Chamfer 0.0385 against 0.0373, 10deg5cm
   0.652 against 0.658).
+- `pose_heads="three"` (`ThreePoseHeads`): the paper's separate MLP_R, MLP_t, MLP_s (eqs. 7-8), each with its own
+  hidden layer on the pooled features, in place of the one MLP that outputs all 12 numbers. Rejected:
+  data_samples/results/front_pose.md (on val at 5,000 steps, 2 seeds, it changed nothing measurable).
+- `nocs_confidence` (`NOCSConfidence`): a per-point log b, the scale of each point's NOCS error, from the NOCS head's
+  inputs detached, for the confidence-weighted Umeyama (estimators.py's `nocs_weighted` and `fused` read
+  LEGAUOutput.nocs_log_b); trained by `losses.confidence_loss` alone (train.loss_terms) and clipped on its own
+  (train.OWN_CLIP), so the rest of the network trains exactly as without it. Rejected:
+  data_samples/results/front_pose.md (the same study: nothing measurable).
 
 The two couplings and the control start as the model without them (their added last layer is zero-initialised: for
 the same weights an untrained coupling returns the plain model's outputs); field_from_points adds to the planes from
 the start. Every variant's extra layers are built where model.py builds the part they extend (LEGAU's
-`decoder_class`, `nocs_head_class`, `pose_head_class`, `GaussianDecoder.build_planes`), so its random initialisation,
-its state_dict keys and their order are those of the single-file model.py that had these switches inline: old
+`decoder_class`, `nocs_head_class`, `pose_head_class`, `GaussianDecoder.build_planes`, `PoseHead.build_output`; the
+confidence head last, after the pose head, under the state_dict prefix `nocs_confidence.`), so its random
+initialisation, its state_dict keys and their order are those of the model.py that had these switches inline: old
 checkpoints load, and a run trained then is reproduced bit for bit (tests/test_variants.py checks both against
 fingerprints recorded with that code).
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 import torch.nn as nn
@@ -139,6 +150,61 @@ class FieldPoseHead(PoseHead):
 
 
 # --------------------------------------------------------------------------------------------------
+# pose_heads="three": the paper's MLP_R, MLP_t, MLP_s
+# --------------------------------------------------------------------------------------------------
+
+
+class ThreePoseHeads(PoseHead):
+    """The pose head with the paper's three output MLPs (Config.pose_heads="three"; eqs. 7-8 as written).
+
+    MLP_R, MLP_t and MLP_s each have their own hidden layer on the pooled features (`PoseHead.pool`), in place of the
+    one MLP to 12 numbers. As there, rot6d = raw + the identity's 6D, and dt and ds start at exactly zero (the last
+    layers of MLP_t and MLP_s are zero-initialised).
+    """
+
+    def build_output(self, cfg: Config) -> None:
+        H = cfg.pose_hidden
+        self.out_R, self.out_t, self.out_s = mlp([4 * H, 2 * H, 6]), mlp([4 * H, 2 * H, 3]), mlp([4 * H, 2 * H, 3])
+        for m in (self.out_t, self.out_s):
+            nn.init.zeros_(m[-1].weight)
+            nn.init.zeros_(m[-1].bias)
+
+    def regress(self, pooled: torch.Tensor):
+        return self.out_R(pooled) + self.rot6d_identity, self.out_t(pooled), self.out_s(pooled)
+
+
+class FieldThreePoseHeads(ThreePoseHeads, FieldPoseHead):
+    """pose_reads_field with pose_heads="three": FieldPoseHead's forward, ThreePoseHeads' output layers."""
+
+
+# --------------------------------------------------------------------------------------------------
+# nocs_confidence: how far each point's NOCS can be trusted
+# --------------------------------------------------------------------------------------------------
+
+
+class NOCSConfidence(nn.Module):
+    """How far each point's NOCS can be trusted: log b per point, for the confidence-weighted Umeyama.
+
+    Not in the paper (its pose comes from the regression head alone). forward(point_tokens (B, N, C),
+    point_feats (B, N, C)) -> log_b (B, N), an MLP on the NOCS head's own inputs, detached: it is trained by
+    `losses.confidence_loss` (the Laplace NLL of the NOCS error) and by nothing else, so the trunk, the NOCS and
+    the pose learn exactly as without it (its gradient is also clipped on its own, train.clip_gradients). Its last
+    layer starts at zero with the bias at log(0.05): every point starts at b = 0.05 NOCS units, about the
+    untrained error, so the first NLL steps are small. `geometry.weighted_pose_from_nocs` weighs a point by
+    exp(-2 log b) = 1 / b^2.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        self.mlp = mlp([2 * cfg.width, cfg.head_hidden, 1])
+        nn.init.zeros_(self.mlp[-1].weight)
+        nn.init.constant_(self.mlp[-1].bias, math.log(0.05))
+
+    def forward(self, point_tokens: torch.Tensor, point_feats: torch.Tensor) -> torch.Tensor:
+        return self.mlp(torch.cat([point_tokens, point_feats], -1).detach())[..., 0]
+
+
+# --------------------------------------------------------------------------------------------------
 # field_from_points: the observation written into the decoded planes
 # --------------------------------------------------------------------------------------------------
 
@@ -202,11 +268,17 @@ class CoupledLEGAU(LEGAU):
     """LEGAU with the parts its variant switches replace (`build_model` builds it when one is on).
 
     The parts are built where LEGAU builds its own (the class properties below), so the random initialisation is
-    drawn in the same order. `forward` is `LEGAU.forward` with three additions, each under its switch: the decoded
-    planes computed for the heads (`GaussianDecoder.planes` of the refined plane tokens, with the NOCS and pose
-    losses' full gradient) and the NOCS head's second pass; the planes passed to the pose head; the points passed
-    to the decoder. With every switch off it computes exactly what LEGAU does (tests/test_variants.py).
+    drawn in the same order; the NOCS confidence (Config.nocs_confidence) is built last, after everything LEGAU
+    builds, so every other parameter's initialisation is the same with it or without it. `forward` is
+    `LEGAU.forward` with four additions, each under its switch: the decoded planes computed for the heads
+    (`GaussianDecoder.planes` of the refined plane tokens, with the NOCS and pose losses' full gradient) and the NOCS
+    head's second pass; the planes passed to the pose head; the confidence's log b (LEGAUOutput.nocs_log_b); the
+    points passed to the decoder. With every switch off it computes exactly what LEGAU does (tests/test_variants.py).
     """
+
+    def __init__(self, cfg: Config, image_encoder: nn.Module | None = None):
+        super().__init__(cfg, image_encoder=image_encoder)
+        self.nocs_confidence = NOCSConfidence(cfg) if cfg.nocs_confidence else None  # last: the others' init is kept
 
     @property
     def decoder_class(self):
@@ -218,6 +290,8 @@ class CoupledLEGAU(LEGAU):
 
     @property
     def pose_head_class(self):
+        if self.cfg.pose_heads == "three":
+            return FieldThreePoseHeads if self.cfg.pose_reads_field else ThreePoseHeads
         return FieldPoseHead if self.cfg.pose_reads_field else PoseHead
 
     def forward(self, batch, image_features=None, field_grad_scale: float = 1.0, field_rows: int | None = None):

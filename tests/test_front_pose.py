@@ -28,7 +28,8 @@ from legau_min.geometry import (
     weighted_pose_from_nocs,
 )
 from legau_min.metrics import rotation_error_deg
-from legau_min.model import LEGAU, Config
+from legau_min.model import Config
+from legau_min.variants import build_model
 
 torch.set_num_threads(1)
 
@@ -153,8 +154,8 @@ def test_estimators_agree_on_a_perfect_sample():
 
 def test_three_heads_start_at_the_identity_and_the_confidence_is_detached():
     torch.manual_seed(0)
-    m = LEGAU(Config.tiny(feature_dim=8, pose_heads="three", nocs_confidence=True, use_field=False),
-              image_encoder=_encoder()).eval()  # fmt: skip
+    m = build_model(Config.tiny(feature_dim=8, pose_heads="three", nocs_confidence=True, use_field=False),
+                    image_encoder=_encoder()).eval()  # fmt: skip
     b = _batch(m.cfg)
     out = m(b)
     assert out.nocs_log_b.shape == (2, m.cfg.n_points)
@@ -184,7 +185,7 @@ def test_a_training_step_with_the_confidence_leaves_every_other_weight_as_withou
         enc, pca = load_image_encoder(), load_feature_pca()
         td = TrainData(root, "train", enc, pca, cache=False)
         torch.manual_seed(tc.seed)
-        model = LEGAU(tc.model_config(feature_dim=pca.out_dim), image_encoder=enc)
+        model = build_model(tc.model_config(feature_dim=pca.out_dim), image_encoder=enc)
         opt = make_optimizer(model, tc)
         for step in range(2):
             r = train_step(model, opt, td, step, tc)
@@ -245,7 +246,9 @@ def test_the_choice_rule_and_auto_read_what_tune_pose_records(tmp_path, capsys):
     assert choose({"head": r["head"], "nocs": r["nocs"]}) == "head"
     torch.manual_seed(0)
     path = tmp_path / "conf.pt"
-    save_checkpoint(path, LEGAU(Config.tiny(feature_dim=16, nocs_confidence=True), image_encoder=_encoder()), step=0)
+    save_checkpoint(
+        path, build_model(Config.tiny(feature_dim=16, nocs_confidence=True), image_encoder=_encoder()), step=0
+    )
     assert resolve_pose_from("auto", load_checkpoint(path)[0]) == "head"  # nothing recorded: the head
     assert tune_pose_main(["--checkpoint", str(path), "--data", "data_samples/legau_samples", "--write"]) == 0
     out = capsys.readouterr().out

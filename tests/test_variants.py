@@ -2,8 +2,10 @@
 
 - Every variant trains as it did, bit for bit: three training steps of the plain model and of each variant give
   the loss terms, the state_dict keys (in order), the initial weights and the trained weights recorded in
-  variant_fingerprints.json by the single-file model.py that had the variants inline. The file holds the full
-  Config and TrainConfig of each run, so a later change of a default does not move them.
+  variant_fingerprints.json by the model.py that had the variants inline (the first five arms before the
+  couplings moved; the front-pose arms, pose_heads="three" and nocs_confidence, before they moved, with the
+  study's LossWeights in the arm's own "weights", and nocs_confidence also with the file's default weights). The
+  file holds the full Config and TrainConfig of each run, so a later change of a default does not move them.
 - `build_model` picks the class; LEGAU refuses a variant's Config; the plain model has none of the variant parts,
   and model.py's source names none of them; with every switch off, CoupledLEGAU computes exactly what LEGAU does
   (its forward is LEGAU.forward with the variants' branches: this catches the two drifting apart).
@@ -16,7 +18,7 @@ import hashlib
 import inspect
 import json
 import sys
-from dataclasses import asdict
+from dataclasses import asdict, replace
 from pathlib import Path
 
 import pytest
@@ -38,8 +40,11 @@ from legau_min.model import (
 from legau_min.variants import (
     CoupledLEGAU,
     FieldPoseHead,
+    FieldThreePoseHeads,
+    NOCSConfidence,
     PointsDecoder,
     SecondPassNOCSHead,
+    ThreePoseHeads,
     build_model,
     project_to_planes,
 )
@@ -53,9 +58,16 @@ ARMS = {
     "nocs_second_pass": {"nocs_second_pass": True},
     "pose_reads_field": {"pose_reads_field": True},
     "field_from_points": {"field_from_points": True},
+    "pose_heads_three": {"pose_heads": "three"},
+    "nocs_confidence": {"nocs_confidence": True},
+    "nocs_confidence_default_weights": {"nocs_confidence": True},
+    "pose_heads_three_nocs_confidence": {"pose_heads": "three", "nocs_confidence": True},
 }
+STUDY_WEIGHTS = ("pose_heads_three", "nocs_confidence", "pose_heads_three_nocs_confidence")
+"""Arms trained with the front-pose study's LossWeights(pose_length=0.2, rotation_form="angle"), held in the arm."""
 VARIANT_NAMES = ("self.second", "def correct", "self.from_field", "field_mix", "read_centres", "FIELD_READ",
-                 "points_context", "project_to_planes", "nocs_first", "field_points")  # fmt: skip
+                 "points_context", "project_to_planes", "nocs_first", "field_points", "NOCSConfidence",
+                 "self.nocs_confidence", "out_R", "out_t", "out_s", 'pose_heads == "three"')  # fmt: skip
 """What model.py held of the variants (PoseHead's own `from_points`, MLP(P), is not one of them)."""
 
 
@@ -96,13 +108,13 @@ def fingerprint(cfg: Config, tc, data) -> dict:
             "trained_digest": _digests(model), "steps": steps, "class": type(model)}  # fmt: skip
 
 
-def _recipe(stored: dict):
+def _recipe(stored: dict, arm: dict | None = None):
+    """The TrainConfig of the recording; an arm's own "weights" (the front-pose study's) replace the file's."""
     from legau_min.losses import LossWeights
     from legau_min.train import TrainConfig
 
-    return TrainConfig(
-        **stored["train_config"], data=str(ROOT / stored["data"]), weights=LossWeights(**stored["weights"])
-    )
+    weights = (arm or {}).get("weights", stored["weights"])
+    return TrainConfig(**stored["train_config"], data=str(ROOT / stored["data"]), weights=LossWeights(**weights))
 
 
 @pytest.fixture(scope="module")
@@ -119,11 +131,11 @@ def recorded():
 
 @pytest.mark.parametrize("arm", list(ARMS))
 def test_each_variant_trains_as_it_did_inside_model_py_bit_for_bit(arm, recorded):
-    stored, tc, data = recorded
+    stored, _, data = recorded
     want = stored["arms"][arm]
     cfg = _config(want["config"])
-    assert [s for s in VARIANT_SWITCHES if getattr(cfg, s)] == list(ARMS[arm])
-    got = fingerprint(cfg, tc, data)
+    assert [s for s, on in VARIANT_SWITCHES.items() if getattr(cfg, s) == on] == list(ARMS[arm])
+    got = fingerprint(cfg, _recipe(stored, want), data)
     assert got["class"] is (LEGAU if arm == "plain" else CoupledLEGAU)
     assert got["keys"] == want["keys"]  # an old checkpoint's keys, in their order
     assert got["init"] == want["init"], [k for k, a, b in zip(want["keys"], got["init"], want["init"]) if a != b]
@@ -139,7 +151,7 @@ def test_each_variant_trains_as_it_did_inside_model_py_bit_for_bit(arm, recorded
 
 def test_build_model_picks_the_class_and_legau_refuses_a_variant():
     parts = lambda m: (type(m.gaussians) if m.gaussians is not None else None, type(m.nocs_head), type(m.pose_head))
-    G, N, P, C = GaussianDecoder, NOCSHead, PoseHead, CoupledLEGAU
+    G, N, P, C, T = GaussianDecoder, NOCSHead, PoseHead, CoupledLEGAU, ThreePoseHeads
     cases = [  # Config overrides, the switches that count, the class, its (decoder, NOCS head, pose head)
         (dict(), [], LEGAU, (G, N, P)),
         (dict(nocs_from_field=True), ["nocs_from_field"], C, (G, SecondPassNOCSHead, P)),
@@ -149,6 +161,12 @@ def test_build_model_picks_the_class_and_legau_refuses_a_variant():
         (dict(field_from_points=True), ["field_from_points"], C, (PointsDecoder, N, P)),
         (dict(nocs_from_field=True, pose_reads_field=True, field_from_points=True),
          ["nocs_from_field", "pose_reads_field", "field_from_points"], C, (PointsDecoder, SecondPassNOCSHead, FieldPoseHead)),
+        (dict(pose_heads="three"), ["pose_heads"], C, (G, N, T)),
+        (dict(nocs_confidence=True), ["nocs_confidence"], C, (G, N, P)),
+        (dict(use_field=False, pose_heads="three", nocs_confidence=True), ["pose_heads", "nocs_confidence"], C,
+         (None, N, T)),
+        (dict(pose_reads_field=True, pose_heads="three"), ["pose_reads_field", "pose_heads"], C,
+         (G, N, FieldThreePoseHeads)),
         # without the field there is nothing to write the points into: the shipped no-field checkpoint has it on
         (dict(use_field=False, field_from_points=True), [], LEGAU, (None, N, P)),
     ]  # fmt: skip
@@ -156,6 +174,12 @@ def test_build_model_picks_the_class_and_legau_refuses_a_variant():
         cfg = make_cfg(**kw)
         m = build(cfg)
         assert variant_switches(cfg) == switches and type(m) is cls and parts(m) == want, kw
+        conf = getattr(m, "nocs_confidence", None)
+        assert isinstance(conf, NOCSConfidence) if cfg.nocs_confidence else conf is None, kw
+        if cfg.nocs_confidence:  # built last, under the prefix train.OWN_CLIP names
+            assert list(m.state_dict())[-len(m.nocs_confidence.state_dict()) :] == [
+                "nocs_confidence." + k for k in m.nocs_confidence.state_dict()
+            ]
         if cls is CoupledLEGAU:
             with pytest.raises(ValueError, match="a variant; build it with variants.build_model"):
                 LEGAU(cfg)
@@ -167,7 +191,9 @@ def test_the_plain_model_has_none_of_the_variant_parts():
     for part in ("second", "from_field", "field_mix", "read_centres", "points_context"):
         assert not [n for n in names if part in n.split(".")], part
     assert not hasattr(m.gaussians, "from_points") and not hasattr(m.nocs_head, "correct")
-    assert not hasattr(m.pose_head, "FIELD_READ")
+    assert not hasattr(m.pose_head, "FIELD_READ") and not hasattr(m, "nocs_confidence")
+    assert not [n for n in names if n.split(".")[-1] in ("out_R", "out_t", "out_s")]
+    assert m(make_batch(2)).nocs_log_b is None  # the field stays, for estimators.py and train.py
     assert list(inspect.signature(PoseHead.forward).parameters) == ["self", "tokens", "interp", "nocs", "points"]
     assert list(inspect.signature(GaussianDecoder.forward).parameters) == ["self", "plane_tokens", "base_colour"]
     src = (ROOT / "legau_min" / "model.py").read_text()
@@ -177,7 +203,7 @@ def test_the_plain_model_has_none_of_the_variant_parts():
 def test_with_every_switch_off_the_coupled_model_computes_what_legau_does():
     """CoupledLEGAU.forward repeats LEGAU.forward with the variants' branches: built with no switch on, it must give
     the same weights, the same outputs and the same gradients, to the bit (field rows and the gradient scale on)."""
-    cfg = make_cfg(nocs_confidence=True)
+    cfg = make_cfg()
     b = make_batch(3)
     res = []
     for cls in (LEGAU, CoupledLEGAU):
@@ -185,16 +211,15 @@ def test_with_every_switch_off_the_coupled_model_computes_what_legau_does():
         m = cls(cfg).train()
         out = m(b, field_rows=2, field_grad_scale=0.1)
         loss = out.nocs.square().sum() + out.rot6d.sum() + out.translation.sum() + out.size.sum()
-        loss = (
-            loss + out.means.sum() + out.opacities.sum() + out.colors.sum() + out.features.sum() + out.nocs_log_b.sum()
-        )
+        loss = loss + out.means.sum() + out.opacities.sum() + out.colors.sum() + out.features.sum()
         loss.backward()
         res.append((m, out))
     (m0, o0), (m1, o1) = res
     assert list(m0.state_dict()) == list(m1.state_dict())
     for k in ("nocs", "rot6d", "rotation", "translation", "size", "local_tokens", "plane_tokens", "means", "quats",
-              "scales", "opacities", "colors", "features", "nocs_log_b"):  # fmt: skip
+              "scales", "opacities", "colors", "features"):  # fmt: skip
         assert torch.equal(getattr(o0, k), getattr(o1, k)), k
+    assert o0.nocs_log_b is None and o1.nocs_log_b is None
     assert o0.extras.keys() == o1.extras.keys() == {"base_colour"}
     for (n, p), (_, q) in zip(m0.named_parameters(), m1.named_parameters()):
         assert (p.grad is None) == (q.grad is None) and (p.grad is None or torch.equal(p.grad, q.grad)), n
@@ -204,17 +229,19 @@ def test_a_variant_checkpoint_loads_as_its_variant(tmp_path):
     from legau_min.checkpoints import load_checkpoint, save_checkpoint
 
     b = make_batch(2)
-    for name in VARIANT_SWITCHES:
-        m = build(make_cfg(**{name: True}), seed=1)
+    for name, on in VARIANT_SWITCHES.items():
+        m = build(make_cfg(**{name: on}), seed=1)
         for p in m.parameters():  # off the zero-initialised last layers, so the variant's path shows in the outputs
             if p.requires_grad:
                 p.data.add_(0.01 * torch.randn_like(p))
         save_checkpoint(tmp_path / f"{name}.pt", m, step=0)
         loaded, _ = load_checkpoint(tmp_path / f"{name}.pt")
-        assert type(loaded) is CoupledLEGAU and getattr(loaded.cfg, name)
+        assert type(loaded) is CoupledLEGAU and getattr(loaded.cfg, name) == on
         with torch.no_grad():
             o0, o1 = m(b), loaded(b)
         assert torch.equal(o0.nocs, o1.nocs) and torch.equal(o0.rot6d, o1.rot6d) and torch.equal(o0.means, o1.means)
+        assert (o0.nocs_log_b is None) == (name != "nocs_confidence")
+        assert o0.nocs_log_b is None or torch.equal(o0.nocs_log_b, o1.nocs_log_b)
 
 
 # --- what each variant computes (moved from test_model.py) -------------------------------------------
@@ -223,7 +250,8 @@ def test_a_variant_checkpoint_loads_as_its_variant(tmp_path):
 @pytest.mark.parametrize(
     "kw",
     [dict(nocs_from_field=True), dict(pose_reads_field=True), dict(nocs_second_pass=True),
-     dict(use_field=False, nocs_second_pass=True), dict(field_from_points=True)],
+     dict(use_field=False, nocs_second_pass=True), dict(field_from_points=True), dict(pose_heads="three"),
+     dict(pose_reads_field=True, pose_heads="three")],
 )  # fmt: skip
 def test_variants_build_and_backpropagate(kw):
     m = build(make_cfg(**kw)).train()
@@ -374,10 +402,14 @@ def _write():
     old = json.loads(FINGERPRINTS.read_text())
     out = {"about": old["about"], "torch": torch.__version__, "data": data_rel, "train_config": tc_d,
            "weights": weights, "arms": {}}  # fmt: skip
+    study = LossWeights(pose_length=0.2, rotation_form="angle")  # the front-pose study's recipe
     for name, kw in ARMS.items():
-        cfg = Config.tiny(feature_dim=pca.out_dim, pose_heads="one", nocs_confidence=False, **kw)
-        fp = fingerprint(cfg, tc, data)
+        cfg = Config.tiny(**{"feature_dim": pca.out_dim, "pose_heads": "one", "nocs_confidence": False, **kw})
+        own = name in STUDY_WEIGHTS
+        fp = fingerprint(cfg, replace(tc, weights=study) if own else tc, data)
         fp.pop("class")
+        if own:
+            fp["weights"] = asdict(study)
         out["arms"][name] = fp
     FINGERPRINTS.write_text(json.dumps(out, separators=(",", ":")) + "\n")
 
