@@ -11,8 +11,8 @@ from pathlib import Path
 
 import pytest
 import torch
+from test_cli import assert_user_error  # the dispatcher in-process: one line `error: ...`, exit 2
 
-from legau_min.__main__ import main
 from legau_min.data import SAMPLES_DIR
 from legau_min.errors import BadInput
 from legau_min.files import check_writable_dir, check_writable_file
@@ -21,26 +21,6 @@ torch.set_num_threads(1)
 
 PROC = "/proc/legau_x"  # /proc exists and passes os.access as root, but holds no new folder
 needs_proc = pytest.mark.skipif(not Path("/proc").is_dir(), reason="needs a /proc pseudo file system")
-
-
-def run(capsys, *argv) -> tuple[int, str, str]:
-    """Run `python -m legau_min ARGV` in-process -> (exit status, stderr, stdout)."""
-    try:
-        code = main(list(argv))
-    except SystemExit as e:  # argparse's own errors
-        code = e.code
-    out, err = capsys.readouterr()
-    return code, err, out
-
-
-def assert_user_error(capsys, expected: str, *argv) -> str:
-    code, err, _ = run(capsys, *argv)
-    assert code == 2, (code, err)
-    assert "Traceback" not in err
-    lines = [line for line in err.splitlines() if line.strip()]
-    assert len(lines) == 1 and lines[0].startswith("error: "), err
-    assert expected in lines[0], lines[0]
-    return lines[0]
 
 
 def _folder_commands(ckpt) -> dict:
