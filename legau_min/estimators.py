@@ -7,9 +7,12 @@ correspondences from which a similarity fit recovers them (NOCS, Wang et al. 201
     nocs           RANSAC Umeyama on the predicted NOCS, size from its extent (geometry.pose_from_nocs; NOCS's
                    own estimator)
     nocs_weighted  one Umeyama fit with each point weighted by its learned confidence 1 / b^2
-                   (geometry.weighted_pose_from_nocs; needs Config.nocs_confidence)
+                   (geometry.weighted_pose_from_nocs; needs Config.nocs_confidence, a rejected variant)
     fused          the head's t and s, and the chordal mean of the head's rotation and nocs_weighted's
-                   (geometry.mean_rotation; needs Config.nocs_confidence)
+                   (geometry.mean_rotation; needs Config.nocs_confidence, a rejected variant)
+
+The two that need confidences were measured on val (data_samples/results/front_pose.md): the weighted fit beats
+RANSAC but both stay below the head on the objects with a front, and `tune-pose` chose the head on both seeds.
 
 Which one ships is chosen on val by `tune-pose` (the rule: the highest val 5deg2cm among the estimators whose
 IoU75 is not below the head's; the head if none beats it) and recorded in the checkpoint under RECORD_KEY;
@@ -43,10 +46,14 @@ def check_pose_from(pose_from: str, cfg=None) -> None:
 
 
 def resolve_pose_from(pose_from: str, blob_or_model) -> str:
-    """'auto' -> the estimator the checkpoint records (`pose_from` in the file; 'head' when it has none)."""
+    """'auto' -> the estimator the checkpoint records (RECORD_KEY in the file; 'head' when it has none).
+    blob_or_model: a loaded model (checkpoints.load_checkpoint sets `recommended_pose_from`) or the file's dict."""
     if pose_from != "auto":
         return pose_from
-    rec = getattr(blob_or_model, "recommended_pose_from", None)  # checkpoints.load_checkpoint sets it
+    if isinstance(blob_or_model, dict):
+        rec = blob_or_model.get(RECORD_KEY)
+    else:
+        rec = getattr(blob_or_model, "recommended_pose_from", None)
     return rec["chosen"] if isinstance(rec, dict) and rec.get("chosen") in POSE_FROM else "head"
 
 
@@ -57,12 +64,23 @@ def choose(results: dict) -> str:
     return max(ok, key=lambda k: results[k]["5deg2cm"]) if ok else "head"
 
 
-def estimate_pose(pose_from: str, head: tuple, nocs, points, log_b=None, seed=0) -> tuple:
+def align_about_y(R, R_ref):
+    """R turned about its own y axis to lie nearest R_ref (a y-cone object's turn about y is arbitrary):
+    R R_y(theta) with theta = atan2(A02 - A20, A00 + A22), A = R^T R_ref, which maximises trace(R_ref^T R R_y)."""
+    A = R.T @ R_ref
+    th = np.arctan2(A[0, 2] - A[2, 0], A[0, 0] + A[2, 2])
+    c, s = np.cos(th), np.sin(th)
+    return R @ np.array([[c, 0.0, s], [0.0, 1.0, 0.0], [-s, 0.0, c]])
+
+
+def estimate_pose(pose_from: str, head: tuple, nocs, points, log_b=None, seed=0, sym: str = "none") -> tuple:
     """(R (3, 3), t (3,), size (3,)) of one sample, numpy float64.
 
     head: the pose head's (R, t, size); nocs (N, 3) predicted NOCS (clipped to [0, 1] here: an unsure head may
     step outside the cube, which the fits reject); points (N, 3) camera-frame metres; log_b (N,) the confidence
-    head's output (None without one); seed: the RANSAC's (pose_from="nocs").
+    head's output (None without one); seed: the RANSAC's (pose_from="nocs"); sym: the sample's symmetry label.
+    For a `y-cone` sample `fused` first turns the NOCS fit about its y axis onto the head's rotation (both turns
+    about y are arbitrary, and averaging two unrelated ones would tilt the mean's y axis).
     """
     R_h, t_h, s_h = (np.asarray(x, dtype=np.float64) for x in head)
     if pose_from == "head":
@@ -78,5 +96,5 @@ def estimate_pose(pose_from: str, head: tuple, nocs, points, log_b=None, seed=0)
     if pose_from == "nocs_weighted":
         return R_w, t_w, s_w
     if pose_from == "fused":
-        return mean_rotation(R_h, R_w), t_h, s_h
+        return mean_rotation(R_h, align_about_y(R_w, R_h) if sym == "y-cone" else R_w), t_h, s_h
     raise ValueError(f"pose_from must be one of {POSE_FROM}, got {pose_from!r}")

@@ -189,7 +189,7 @@ def predict_batch(model, b, pose_from: str = "head", image_features=None, seed: 
         for i in range(len(b)):
             log_b = None if conf is None else conf[i].double().numpy()
             Ri, ti, si = estimate_pose(pose_from, (res["R"][i], res["t"][i], res["size"][i]), out.nocs[i].double().numpy(),
-                                       b.points[i].double().numpy(), log_b, seed=[seed, i])  # fmt: skip
+                                       b.points[i].double().numpy(), log_b, seed=[seed, i], sym=b.sym[i])  # fmt: skip
             R.append(Ri), t.append(ti), s.append(si)
         res.update(R=np.stack(R), t=np.stack(t), size=np.stack(s))
     if refine:
@@ -823,11 +823,13 @@ def tune_pose_main(argv=None) -> int:
         results[name] = r = {"5deg2cm": o["5deg2cm"], "10deg5cm": o["10deg5cm"], "IoU75": o["IoU75"],
                              "fronts": {g: pc[g]["5deg2cm"] for g in ("camera", "laptop", "mug (handle visible)")
                                         if g in pc},
-                             "occluded_5deg2cm": float(ok[occluded[per["index"]]].mean()),
+                             "occluded_5deg2cm": float(ok[occluded[per["index"]]].mean())
+                             if occluded[per["index"]].any() else None,
                              "wall_s": time.perf_counter() - t0}  # fmt: skip
         fr = " | ".join(f"{100 * v:.1f}" for v in r["fronts"].values())
+        occ = "-" if r["occluded_5deg2cm"] is None else f"{100 * r['occluded_5deg2cm']:.1f}"
         print(f"| {name} | {100 * r['5deg2cm']:.1f} | {100 * r['10deg5cm']:.1f} | {100 * r['IoU75']:.1f} | {fr} | "
-              f"{100 * r['occluded_5deg2cm']:.1f} | {r['wall_s']:.0f} |", flush=True)  # fmt: skip
+              f"{occ} | {r['wall_s']:.0f} |", flush=True)  # fmt: skip
     best = choose(results)
     print(f"chosen: {best} ({RULE})")
     record = {"chosen": best, "rule": RULE, "chosen_on": f"{a.split} split of {a.data} ({len(ds)} samples)",

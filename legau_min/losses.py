@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 
@@ -193,7 +194,8 @@ def _per_object(x: torch.Tensor, scale) -> torch.Tensor:
     per sample (each object's diagonal: canonical units)."""
     if scale is None:
         return x
-    if isinstance(scale, (int, float)):
+    if np.ndim(scale) == 0:  # one length (a Python or numpy number, or a 0-d tensor)
+        scale = float(scale)
         if not scale > 0:
             raise ValueError(f"a pose length must be > 0 metres, got {scale}")
         return x / scale
@@ -205,9 +207,9 @@ def translation_loss(pred_t: torch.Tensor, gt_t: torch.Tensor, scale=None) -> to
 
     scale: how a metre is counted. None: metres, as the paper writes it. A float L (metres): metres / L, the same
     for every object, so a centimetre costs the same on a mug as on a laptop, as the 2 cm and 5 cm of the metrics
-    count it; training uses L = `LossWeights.pose_length` (0.2 m, see there). A (B,) tensor of each object's
-    bounding-box diagonal: canonical units (metres / diagonal), which weighs a centimetre on a 0.44 m laptop at a
-    third of one on a 0.15 m mug (the first recipe's choice, `pose_length=None`).
+    count it (`LossWeights.pose_length`, e.g. 0.2 m: screened and left off, data_samples/results/front_pose.md).
+    A (B,) tensor of each object's bounding-box diagonal: canonical units (metres / diagonal), which weighs a
+    centimetre on a 0.44 m laptop at a third of one on a 0.15 m mug: what training uses (`pose_length=None`).
     """
     if pred_t.shape != gt_t.shape:
         raise ValueError(f"pred_t and gt_t shapes differ: {tuple(pred_t.shape)} vs {tuple(gt_t.shape)}")
@@ -229,8 +231,8 @@ def pose_losses(pred_rot, pred_t, pred_size, gt_R, gt_t, gt_size, sym, scale=Non
     y column (or axis) for y-symmetric samples, and t and s divided by a length when `scale` is given.
 
     pred_rot: (B, 6) raw 6D with rotation_form "6d" (`rotation_loss`), (B, 3, 3) decoded with "angle"
-    (`rotation_angle_loss`). scale: None for metres, a float length in metres (training: `pose_length`) or (B,)
-    object diagonals (canonical units); see `translation_loss`.
+    (`rotation_angle_loss`). scale: None for metres, a float length in metres (the `pose_length` option) or (B,)
+    object diagonals (canonical units, what training passes by default); see `translation_loss`.
     """
     if rotation_form not in ROTATION_FORMS:
         raise ValueError(f"rotation_form must be one of {ROTATION_FORMS}, got {rotation_form!r}")
@@ -524,7 +526,8 @@ class LossWeights:
     def __post_init__(self):
         if self.rotation_form not in ROTATION_FORMS:
             raise ValueError(f"LossWeights.rotation_form must be one of {ROTATION_FORMS}, got {self.rotation_form!r}")
-        if self.pose_length is not None and not (isinstance(self.pose_length, (int, float)) and self.pose_length > 0):
+        ok = isinstance(self.pose_length, (int, float)) and not isinstance(self.pose_length, bool)
+        if self.pose_length is not None and not (ok and self.pose_length > 0):
             raise ValueError(f"LossWeights.pose_length is a length in metres (> 0) or None, got {self.pose_length!r}")
 
     @classmethod

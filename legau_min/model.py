@@ -114,8 +114,8 @@ class Config:
     head_hidden: int = 64  # hidden width of the NOCS head
     pose_hidden: int = 32  # H of the pose head (its three per-point MLPs output 2H each: the costliest per-point part)
     pose_heads: str = "one"  # one MLP outputs R, t and s; "three" (MLP_R, MLP_t, MLP_s) is a variant, in variants.py;
-    # off: no measurable change on val at 5,000 steps over 2 seeds (front_pose.md)
-    nocs_confidence: bool = False  # a variant, in variants.py; off: no measurable change over 2 seeds (front_pose.md)
+    # off: screened with two loss options, no real change on val at 5,000 steps over 2 seeds (front_pose.md)
+    nocs_confidence: bool = False  # a variant, in variants.py; off: its estimators lost to the head (front_pose.md)
     # --- couplings of the field to pose (the field ones need use_field; data_samples/results/couplings.md) ---
     nocs_from_field: bool = False  # a variant, in variants.py; off: no pose gain over 2 seeds (5deg2cm -1.0 points)
     nocs_second_pass: bool = False  # a variant, in variants.py (nocs_from_field's control); off: 5deg2cm -2.2 points

@@ -260,7 +260,9 @@ def predict(model, rgb, depth, mask, K, category: str, *, pose_from: str = "auto
     nocs = out.nocs[0].double().numpy()
     head = tuple(x[0].double().numpy() for x in (out.rotation, out.translation, out.size))
     log_b = None if out.nocs_log_b is None else out.nocs_log_b[0].double().numpy()
-    R, t, size = estimate_pose(pose_from, head, nocs, pts, log_b, seed=seed)
+    from .categories import get_category
+
+    R, t, size = estimate_pose(pose_from, head, nocs, pts, log_b, seed=seed, sym=get_category(category).sym)
     refined = False
     if refine:
         from .refine import refine_pose

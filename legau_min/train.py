@@ -451,7 +451,8 @@ def _params_of(model: LEGAU, prefixes) -> list:
 
 
 def clip_gradients(model: LEGAU, tc: TrainConfig) -> dict:
-    """Clip the gradients in place; returns the norms before clipping: {"all"} and, per branch, {"field"}.
+    """Clip the gradients in place; returns the norms before clipping: {"all"} (without OWN_CLIP's modules) and,
+    per branch, {"field"} and {"confidence"} (the NOCS confidence variant, clipped on its own).
 
     With `clip_per_branch` the Gaussian decoder's gradient is clipped to `grad_clip` on its own and everything
     else (trunk, heads, planes) on its own: a large rendered gradient in the decoder then no longer shrinks the

@@ -21,12 +21,15 @@ what the study found (data_samples/results/):
   0.652 against 0.658).
 - `pose_heads="three"` (`ThreePoseHeads`): the paper's separate MLP_R, MLP_t, MLP_s (eqs. 7-8), each with its own
   hidden layer on the pooled features, in place of the one MLP that outputs all 12 numbers. Rejected:
-  data_samples/results/front_pose.md (on val at 5,000 steps, 2 seeds, it changed nothing measurable).
+  data_samples/results/front_pose.md (screened together with `pose_length` and `rotation_form` on val at 5,000
+  steps, 2 seeds: 5deg2cm +0.8 points, p[-1.6, +3.2], not real).
 - `nocs_confidence` (`NOCSConfidence`): a per-point log b, the scale of each point's NOCS error, from the NOCS head's
   inputs detached, for the confidence-weighted Umeyama (estimators.py's `nocs_weighted` and `fused` read
   LEGAUOutput.nocs_log_b); trained by `losses.confidence_loss` alone (train.loss_terms) and clipped on its own
-  (train.OWN_CLIP), so the rest of the network trains exactly as without it. Rejected:
-  data_samples/results/front_pose.md (the same study: nothing measurable).
+  (train.OWN_CLIP), so the rest of the network trains exactly as without it (it cannot change the head). Rejected:
+  data_samples/results/front_pose.md (its estimators lost to the head on val: 5deg2cm nocs_weighted 58.9 / 62.0,
+  fused 72.2 / 71.2, head 74.1 / 74.0; tune-pose chose the head on both seeds). Its NLL, e / b + log b, is
+  negative once the error is below 1/e, so a run with it logs a negative total (the curves' log axis drops it).
 
 The two couplings and the control start as the model without them (their added last layer is zero-initialised: for
 the same weights an untrained coupling returns the plain model's outputs); field_from_points adds to the planes from
@@ -189,8 +192,8 @@ class NOCSConfidence(nn.Module):
     point_feats (B, N, C)) -> log_b (B, N), an MLP on the NOCS head's own inputs, detached: it is trained by
     `losses.confidence_loss` (the Laplace NLL of the NOCS error) and by nothing else, so the trunk, the NOCS and
     the pose learn exactly as without it (its gradient is also clipped on its own, train.clip_gradients). Its last
-    layer starts at zero with the bias at log(0.05): every point starts at b = 0.05 NOCS units, about the
-    untrained error, so the first NLL steps are small. `geometry.weighted_pose_from_nocs` weighs a point by
+    layer starts at zero with the bias at log(0.05): every point starts at b = 0.05 NOCS units, about the trained
+    error (the untrained one is 3-4 times that: the NLL's first steps raise b). `geometry.weighted_pose_from_nocs` weighs a point by
     exp(-2 log b) = 1 / b^2.
     """
 

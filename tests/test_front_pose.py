@@ -6,7 +6,7 @@
 - `confidence_loss` is minimised at b = the error (the Laplace NLL's closed form);
 - `weighted_pose_from_nocs` recovers a known similarity, and with low confidence on corrupted points matches an
   Umeyama fit of the clean points alone; `mean_rotation` lies halfway along the geodesic;
-- the three pose heads start at the identity and zero offsets; the confidence head leaves every other weight of a
+- the three pose heads start with zero translation and size offsets; the confidence head leaves every other weight of a
   training step exactly as without it;
 - `--pose-from`: an unknown name and a checkpoint without confidences each get one line and exit 2.
 """
@@ -152,7 +152,7 @@ def test_estimators_agree_on_a_perfect_sample():
         estimate_pose("fused", head, nocs, pts, None)
 
 
-def test_three_heads_start_at_the_identity_and_the_confidence_is_detached():
+def test_three_heads_start_at_zero_offsets_and_the_confidence_is_detached():
     torch.manual_seed(0)
     m = build_model(Config.tiny(feature_dim=8, pose_heads="three", nocs_confidence=True, use_field=False),
                     image_encoder=_encoder()).eval()  # fmt: skip
@@ -270,3 +270,38 @@ def test_bench_pose_times_every_estimator_the_checkpoint_supports(capsys, tiny_c
     assert bench_pose_main(["--checkpoint", str(tiny_ckpt), "--crops", "2"]) == 0
     out = capsys.readouterr().out
     assert "pose from head" in out and "pose from nocs " in out and "fused" not in out  # no confidences in it
+
+
+def test_fused_turns_a_y_cone_fit_onto_the_head_before_averaging():
+    from legau_min.estimators import align_about_y
+
+    rng = np.random.default_rng(9)
+    R_h = random_rotation(rng)
+    np.testing.assert_allclose(align_about_y(R_h @ rot_y(2.5), R_h), R_h, atol=1e-12)  # any turn about y undone
+    R, t, s, nocs, pts = _similarity(rng)
+    head = (R @ rot_y(2.0), t, np.full(3, 0.8 * s))  # the head's turn about y: 2 rad from the fit's
+    Rf, _, _ = estimate_pose("fused", head, nocs, pts, np.zeros(len(nocs)), sym="y-cone")
+    assert rotation_angle_deg(Rf, head[0]) < 1e-6  # the same y axis: the mean is the head's rotation
+    Rn, _, _ = estimate_pose("fused", head, nocs, pts, np.zeros(len(nocs)), sym="none")
+    assert rotation_angle_deg(Rn, head[0]) > 45  # without the turn the mean is half-way (57 deg)
+
+
+def test_auto_reads_a_recorded_choice_other_than_the_head(tmp_path, capsys):
+    from legau_min.checkpoints import load_checkpoint, read_checkpoint, save_checkpoint
+    from legau_min.estimators import RECORD_KEY, resolve_pose_from
+    from legau_min.evaluate import main as eval_main
+    from legau_min.variants import build_model
+
+    torch.manual_seed(0)
+    path = tmp_path / "conf.pt"
+    save_checkpoint(
+        path, build_model(Config.tiny(feature_dim=16, nocs_confidence=True), image_encoder=_encoder()), step=0
+    )
+    blob = read_checkpoint(path)
+    blob[RECORD_KEY] = {"chosen": "nocs_weighted", "rule": "by hand", "chosen_on": "a test", "candidates": {}}
+    torch.save(blob, path)
+    assert resolve_pose_from("auto", load_checkpoint(path)[0]) == "nocs_weighted"
+    assert resolve_pose_from("auto", blob) == "nocs_weighted" and resolve_pose_from("head", blob) == "head"
+    assert eval_main(["--checkpoint", str(path), "--data", "data_samples/legau_samples", "--split", "val",
+                      "--max-samples", "8", "--no-field-metrics"]) == 0  # fmt: skip
+    assert "pose from nocs_weighted" in capsys.readouterr().out
