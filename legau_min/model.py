@@ -903,39 +903,54 @@ class LEGAU(nn.Module):
         field_rows: decode the Gaussians of the first field_rows samples only (None: all B). Training uses it: the
         decoder is a third of the step at B = 16, and its losses need only a few samples per step.
         Returns a LEGAUOutput (shapes in its definition; the Gaussians have field_rows rows when it is given)."""
-        cfg = self.cfg
         t = self.tokens(batch, image_features)  # the embeddings, assembled into one sequence
-        B, R, M = len(t.sequence), cfg.plane_res, cfg.n_local
-        centroid, p, point_feats, centre_idx, interp = t.centroid, t.points, t.point_feats, t.centre_idx, t.interp
         x = t.sequence
         for blk in self.blocks:
             x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
-        x = self.norm(x)
-        local = x[:, -M:]  # (B, M, C) refined local embedding
+        x = self.norm(x)  # (B, G*M, C) the refined sequence [planes | local]
+        out, point_tokens = self.heads(batch, t, x)
+        if self.field is not None:
+            self.decode_field(out, t, x, point_tokens, field_grad_scale, field_rows)
+        return out
 
-        # NOCS and pose
-        point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
-        nocs = self.nocs_head(point_tokens, point_feats)
-        rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
-        out = LEGAUOutput(
+    def heads(self, batch, t: LEGAUTokens, x: torch.Tensor) -> tuple[LEGAUOutput, torch.Tensor]:
+        """NOCS and pose from the refined sequence x (B, G*M, C) -> (the output without the Gaussians,
+        point_tokens (B, N, C): the refined local tokens propagated to the points)."""
+        local = x[:, -self.cfg.n_local :]  # (B, M, C) refined local embedding
+        point_tokens = t.interp @ local  # (B, N, C) refined tokens propagated to the points
+        nocs = self.nocs_head(point_tokens, t.point_feats)
+        rot6d, dt, ds = self.pose_head(local, t.interp, nocs, t.points)
+        return self.pose_output(batch, t, local, nocs, rot6d, dt, ds), point_tokens
+
+    def pose_output(self, batch, t: LEGAUTokens, local, nocs, rot6d, dt, ds, extras=None) -> LEGAUOutput:
+        """The heads' raw outputs as a LEGAUOutput: rot6d decoded y-first, t = centroid + point_scale dt,
+        size = the category's mean size + point_scale ds."""
+        cfg = self.cfg
+        return LEGAUOutput(
             nocs=nocs,
             rot6d=rot6d,
             rotation=rotation_6d_to_matrix(rot6d, y_first=True),
-            translation=centroid + cfg.point_scale * dt,
+            translation=t.centroid + cfg.point_scale * dt,
             size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
             local_tokens=local,
-            local_index=centre_idx,
+            local_index=t.centre_idx,
+            extras={} if extras is None else extras,
         )
-        if self.field is not None:
-            out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
-        if self.field is not None and field_rows != 0:
-            base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
-            rows = slice(0, B if field_rows is None else field_rows)
-            planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
-            out.extras["base_colour"] = base  # (B, 3) or None: what the decoder's colours are residuals around
-            for k, v in self.gaussians(planes, None if base is None else base[rows]).items():
-                setattr(out, k, v)
-        return out
+
+    def decode_field(self, out: LEGAUOutput, t: LEGAUTokens, x, point_tokens, field_grad_scale, field_rows) -> None:
+        """Fill out's plane tokens and (unless field_rows == 0) the Gaussians of the first field_rows samples,
+        decoded from the refined planes behind `scale_grad(., field_grad_scale)` (see `forward`)."""
+        cfg = self.cfg
+        B, R, M = len(x), cfg.plane_res, cfg.n_local
+        out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
+        if field_rows == 0:
+            return
+        base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
+        rows = slice(0, B if field_rows is None else field_rows)
+        planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
+        out.extras["base_colour"] = base  # (B, 3) or None: what the decoder's colours are residuals around
+        for k, v in self.gaussians(planes, None if base is None else base[rows]).items():
+            setattr(out, k, v)
 
     def tokens(self, batch, image_features: torch.Tensor | None = None) -> LEGAUTokens:
         """The first stage of `forward`: the embeddings assembled into one token sequence (a LEGAUTokens).

@@ -49,13 +49,11 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-from .geometry import rotation_6d_to_matrix
 from .model import (
     LEGAU,
     PLANE_AXES,
     Config,
     GaussianDecoder,
-    LEGAUOutput,
     NOCSHead,
     PoseHead,
     interp_matrix,
@@ -272,8 +270,8 @@ class CoupledLEGAU(LEGAU):
 
     The parts are built where LEGAU builds its own (the class properties below), so the random initialisation is
     drawn in the same order; the NOCS confidence (Config.nocs_confidence) is built last, after everything LEGAU
-    builds, so every other parameter's initialisation is the same with it or without it. `forward` is
-    `LEGAU.forward` with four additions, each under its switch: the decoded planes computed for the heads
+    builds, so every other parameter's initialisation is the same with it or without it. `forward` is LEGAU's; its
+    two stages `heads` and `decode_field` are overridden with four additions, each under its switch: the decoded planes computed for the heads
     (`GaussianDecoder.planes` of the refined plane tokens, with the NOCS and pose losses' full gradient) and the NOCS
     head's second pass; the planes passed to the pose head; the confidence's log b (LEGAUOutput.nocs_log_b); the
     points passed to the decoder. With every switch off it computes exactly what LEGAU does (tests/test_variants.py).
@@ -297,59 +295,46 @@ class CoupledLEGAU(LEGAU):
             return FieldThreePoseHeads if self.cfg.pose_reads_field else ThreePoseHeads
         return FieldPoseHead if self.cfg.pose_reads_field else PoseHead
 
-    def forward(self, batch, image_features=None, field_grad_scale: float = 1.0, field_rows: int | None = None):
-        """As `LEGAU.forward`; extras also hold "nocs_first" (B, N, 3), the first NOCS pass (nocs_from_field,
-        nocs_second_pass), and "field_points" (xyz (B, N, 3), feats (B, N, 2C + 3)), what the decoder wrote into its
-        planes (field_from_points; train._redecode passes them again)."""
+    def heads(self, batch, t, x):
+        """As `LEGAU.heads`; extras also hold "nocs_first" (B, N, 3), the first NOCS pass (nocs_from_field,
+        nocs_second_pass), and the output `nocs_log_b` (nocs_confidence)."""
         cfg = self.cfg
-        t = self.tokens(batch, image_features)
-        B, R, M = len(t.sequence), cfg.plane_res, cfg.n_local
-        centroid, p, point_feats, centre_idx, interp = t.centroid, t.points, t.point_feats, t.centre_idx, t.interp
-        x = t.sequence
-        for blk in self.blocks:
-            x = blk(x, t.n_groups, t.text_tokens, t.text_vec)
-        x = self.norm(x)
+        B, R, M = len(x), cfg.plane_res, cfg.n_local
         local = x[:, -M:]  # (B, M, C) refined local embedding
-
-        # NOCS and pose
-        point_tokens = interp @ local  # (B, N, C) refined tokens propagated to the points
-        nocs = self.nocs_head(point_tokens, point_feats)
+        point_tokens = t.interp @ local  # (B, N, C) refined tokens propagated to the points
+        nocs = self.nocs_head(point_tokens, t.point_feats)
         decoded = None  # the decoded planes, when a coupling reads them (the NOCS and pose losses reach them fully)
         if cfg.nocs_from_field or cfg.pose_reads_field:
             decoded = self.gaussians.planes(x[:, : 3 * M].view(B, 3, R, R, -1))
         extras = {}
         if cfg.nocs_from_field or cfg.nocs_second_pass:
             extras["nocs_first"] = nocs  # (B, N, 3) the first pass; training supervises both
-            nocs = self.nocs_head.correct(nocs, point_tokens, point_feats, decoded if cfg.nocs_from_field else None)
-        if cfg.pose_reads_field:
-            rot6d, dt, ds = self.pose_head(local, interp, nocs, p, decoded)
-        else:
-            rot6d, dt, ds = self.pose_head(local, interp, nocs, p)
-        out = LEGAUOutput(
-            nocs=nocs,
-            rot6d=rot6d,
-            rotation=rotation_6d_to_matrix(rot6d, y_first=True),
-            translation=centroid + cfg.point_scale * dt,
-            size=self.mean_sizes[batch.category_id] + cfg.point_scale * ds,
-            local_tokens=local,
-            local_index=centre_idx,
-            extras=extras,
-        )
+            nocs = self.nocs_head.correct(nocs, point_tokens, t.point_feats, decoded if cfg.nocs_from_field else None)
+        field = (decoded,) if cfg.pose_reads_field else ()
+        rot6d, dt, ds = self.pose_head(local, t.interp, nocs, t.points, *field)
+        out = self.pose_output(batch, t, local, nocs, rot6d, dt, ds, extras)
         if self.nocs_confidence is not None:
-            out.nocs_log_b = self.nocs_confidence(point_tokens, point_feats)
-        if self.field is not None:
-            out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
-        if self.field is not None and field_rows != 0:
-            base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
-            rows = slice(0, B if field_rows is None else field_rows)
-            planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
-            out.extras["base_colour"] = base  # (B, 3) or None: what the decoder's colours are residuals around
-            pts = ()
-            if cfg.field_from_points:  # where the points sit in the canonical frame: the NOCS, without its gradient
-                xyz = nocs.detach() - 0.5
-                feats = torch.cat([point_tokens, point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
-                out.extras["field_points"] = (xyz, feats)
-                pts = ((xyz[rows], scale_grad(feats[rows], field_grad_scale)),)
-            for k, v in self.gaussians(planes, None if base is None else base[rows], *pts).items():
-                setattr(out, k, v)
-        return out
+            out.nocs_log_b = self.nocs_confidence(point_tokens, t.point_feats)
+        return out, point_tokens
+
+    def decode_field(self, out, t, x, point_tokens, field_grad_scale, field_rows) -> None:
+        """As `LEGAU.decode_field`; with field_from_points the decoder also reads the points at their NOCS, and
+        extras hold "field_points" (xyz (B, N, 3), feats (B, N, 2C + 3)), what it wrote into its planes
+        (train._redecode passes them again)."""
+        if not self.cfg.field_from_points:
+            return super().decode_field(out, t, x, point_tokens, field_grad_scale, field_rows)
+        cfg = self.cfg
+        B, R, M = len(x), cfg.plane_res, cfg.n_local
+        out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
+        if field_rows == 0:
+            return
+        base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
+        rows = slice(0, B if field_rows is None else field_rows)
+        planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
+        out.extras["base_colour"] = base
+        xyz = out.nocs.detach() - 0.5  # where the points sit in the canonical frame: the NOCS, without its gradient
+        feats = torch.cat([point_tokens, t.point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
+        out.extras["field_points"] = (xyz, feats)
+        pts = (xyz[rows], scale_grad(feats[rows], field_grad_scale))
+        for k, v in self.gaussians(planes, None if base is None else base[rows], pts).items():
+            setattr(out, k, v)

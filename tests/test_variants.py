@@ -8,7 +8,7 @@
   file holds the full Config and TrainConfig of each run, so a later change of a default does not move them.
 - `build_model` picks the class; LEGAU refuses a variant's Config; the plain model has none of the variant parts,
   and model.py's source names none of them; with every switch off, CoupledLEGAU computes exactly what LEGAU does
-  (its forward is LEGAU.forward with the variants' branches: this catches the two drifting apart).
+  (its heads and decode_field are LEGAU's with the variants' branches: this catches the two drifting apart).
 - A variant's checkpoint loads as its variant; each variant builds and backpropagates; the couplings start as the
   model without them and read the field where they say (a bilinear read by hand); `project_to_planes` is a
   scatter-mean (a loop over the points).
@@ -201,7 +201,7 @@ def test_the_plain_model_has_none_of_the_variant_parts():
 
 
 def test_with_every_switch_off_the_coupled_model_computes_what_legau_does():
-    """CoupledLEGAU.forward repeats LEGAU.forward with the variants' branches: built with no switch on, it must give
+    """CoupledLEGAU.heads and decode_field repeat LEGAU's with the variants' branches: built with no switch on, it must give
     the same weights, the same outputs and the same gradients, to the bit (field rows and the gradient scale on)."""
     cfg = make_cfg()
     b = make_batch(3)
