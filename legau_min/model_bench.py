@@ -263,18 +263,19 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
-def bench_refine_main(argv=None) -> int:
-    """`python -m legau_min bench-refine`: the time refinement adds per crop, batch 1 and batched, 1 thread."""
+def _crop_bench(prog: str, doc: str, argv, extra=None):
+    """The shared start of bench-refine and bench-pose: parse --checkpoint, --crops, --threads (and `extra(ap)`'s
+    options), load the model and the shipped val split -> (args, model, dataset, the crops' indices)."""
     import numpy as np
 
     from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
     from .data import SAMPLES_DIR, LegauDataset
     from .errors import ArgumentParser, check_int
-    from .evaluate import predict_batch
 
-    ap = ArgumentParser(prog="python -m legau_min bench-refine", description=bench_refine_main.__doc__)
+    ap = ArgumentParser(prog=f"python -m legau_min {prog}", description=doc)
     ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
-    ap.add_argument("--steps", default="0,10,30", help="refinement steps to time (default %(default)s)")
+    if extra is not None:
+        extra(ap)
     ap.add_argument("--crops", type=int, default=20, help="held-out crops timed one by one (default %(default)s)")
     ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
     a = ap.parse_args(argv)
@@ -284,18 +285,37 @@ def bench_refine_main(argv=None) -> int:
     model, _ = load_checkpoint(a.checkpoint)
     ds = LegauDataset(SAMPLES_DIR, "val")
     idx = np.linspace(0, len(ds) - 1, a.crops).round().astype(np.int64)
-    batch32 = ds.batch(idx[:32] if len(idx) >= 32 else np.arange(min(32, len(ds))))
     print(f"{a.checkpoint}, {a.threads} thread(s); medians over {a.crops} held-out crops, after one warm-up each")
+    return a, model, ds, idx
+
+
+def _median_per_crop(ds, idx, run) -> float:
+    """The median seconds of run(batch of one crop) over the crops idx, each after one warm-up call (the
+    allocator, first-call paths)."""
+    times = []
+    for i in idx:
+        b = ds.batch([int(i)])
+        run(b)
+        t0 = time.perf_counter()
+        run(b)
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times)
+
+
+def bench_refine_main(argv=None) -> int:
+    """`python -m legau_min bench-refine`: the time refinement adds per crop, batch 1 and batched, 1 thread."""
+    import numpy as np
+
+    from .evaluate import predict_batch
+
+    def steps(ap):
+        ap.add_argument("--steps", default="0,10,30", help="refinement steps to time (default %(default)s)")
+
+    a, model, ds, idx = _crop_bench("bench-refine", bench_refine_main.__doc__, argv, steps)
+    batch32 = ds.batch(idx[:32] if len(idx) >= 32 else np.arange(min(32, len(ds))))
     base = None
     for n in (int(x) for x in a.steps.split(",")):
-        times = []
-        for i in idx:
-            b = ds.batch([int(i)])
-            predict_batch(model, b, refine=n)  # warm-up (allocator, first-call paths)
-            t0 = time.perf_counter()
-            predict_batch(model, b, refine=n)
-            times.append(time.perf_counter() - t0)
-        med = statistics.median(times)
+        med = _median_per_crop(ds, idx, lambda b, n=n: predict_batch(model, b, refine=n))
         base = med if base is None and n == 0 else base
         t0 = time.perf_counter()
         predict_batch(model, batch32, refine=n)
@@ -309,34 +329,11 @@ def bench_refine_main(argv=None) -> int:
 def bench_pose_main(argv=None) -> int:
     """`python -m legau_min bench-pose`: the time per crop of each estimator (a batch of one, the model's forward
     included, medians over held-out crops after a warm-up each)."""
-    import numpy as np
-
-    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
-    from .data import SAMPLES_DIR, LegauDataset
-    from .errors import check_int
     from .estimators import NEEDS_CONFIDENCE, POSE_FROM
     from .evaluate import predict_batch
 
-    ap = ArgumentParser(prog="python -m legau_min bench-pose", description=bench_pose_main.__doc__)
-    ap.add_argument("--checkpoint", default=str(SHIPPED_CHECKPOINT), help="default: data_samples/legau_small.pt")
-    ap.add_argument("--crops", type=int, default=20, help="held-out crops timed one by one (default %(default)s)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
-    a = ap.parse_args(argv)
-    check_int(a.crops, "--crops", 1)
-    check_int(a.threads, "--threads", 1)
-    torch.set_num_threads(a.threads)
-    model, _ = load_checkpoint(a.checkpoint)
-    ds = LegauDataset(SAMPLES_DIR, "val")
-    idx = np.linspace(0, len(ds) - 1, a.crops).round().astype(np.int64)
-    names = [n for n in POSE_FROM if model.cfg.nocs_confidence or n not in NEEDS_CONFIDENCE]
-    print(f"{a.checkpoint}, {a.threads} thread(s); medians over {a.crops} held-out crops, after one warm-up each")
-    for name in names:
-        times = []
-        for i in idx:
-            b = ds.batch([int(i)])
-            predict_batch(model, b, name)  # warm-up
-            t0 = time.perf_counter()
-            predict_batch(model, b, name)
-            times.append(time.perf_counter() - t0)
-        print(f"pose from {name:<13} {1000 * statistics.median(times):6.1f} ms per crop")
+    a, model, ds, idx = _crop_bench("bench-pose", bench_pose_main.__doc__, argv)
+    for name in [n for n in POSE_FROM if model.cfg.nocs_confidence or n not in NEEDS_CONFIDENCE]:
+        med = _median_per_crop(ds, idx, lambda b, name=name: predict_batch(model, b, name))
+        print(f"pose from {name:<13} {1000 * med:6.1f} ms per crop")
     return 0
