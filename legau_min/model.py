@@ -949,8 +949,14 @@ class LEGAU(nn.Module):
         rows = slice(0, B if field_rows is None else field_rows)
         planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
         out.extras["base_colour"] = base  # (B, 3) or None: what the decoder's colours are residuals around
-        for k, v in self.gaussians(planes, None if base is None else base[rows]).items():
+        more = self.decoder_inputs(out, t, point_tokens, rows, field_grad_scale)
+        for k, v in self.gaussians(planes, None if base is None else base[rows], *more).items():
             setattr(out, k, v)
+
+    def decoder_inputs(self, out, t, point_tokens, rows, field_grad_scale) -> tuple:
+        """What the Gaussian decoder reads besides the planes and the base colour: nothing in the model that
+        ships (variants.CoupledLEGAU passes the observed points here)."""
+        return ()
 
     def tokens(self, batch, image_features: torch.Tensor | None = None) -> LEGAUTokens:
         """The first stage of `forward`: the embeddings assembled into one token sequence (a LEGAUTokens).

@@ -271,7 +271,7 @@ class CoupledLEGAU(LEGAU):
     The parts are built where LEGAU builds its own (the class properties below), so the random initialisation is
     drawn in the same order; the NOCS confidence (Config.nocs_confidence) is built last, after everything LEGAU
     builds, so every other parameter's initialisation is the same with it or without it. `forward` is LEGAU's; its
-    two stages `heads` and `decode_field` are overridden with four additions, each under its switch: the decoded planes computed for the heads
+    stages `heads` and `decoder_inputs` are overridden with four additions, each under its switch: the decoded planes computed for the heads
     (`GaussianDecoder.planes` of the refined plane tokens, with the NOCS and pose losses' full gradient) and the NOCS
     head's second pass; the planes passed to the pose head; the confidence's log b (LEGAUOutput.nocs_log_b); the
     points passed to the decoder. With every switch off it computes exactly what LEGAU does (tests/test_variants.py).
@@ -317,24 +317,13 @@ class CoupledLEGAU(LEGAU):
             out.nocs_log_b = self.nocs_confidence(point_tokens, t.point_feats)
         return out, point_tokens
 
-    def decode_field(self, out, t, x, point_tokens, field_grad_scale, field_rows) -> None:
-        """As `LEGAU.decode_field`; with field_from_points the decoder also reads the points at their NOCS, and
+    def decoder_inputs(self, out, t, point_tokens, rows, field_grad_scale) -> tuple:
+        """As `LEGAU.decoder_inputs`; with field_from_points the decoder also reads the points at their NOCS, and
         extras hold "field_points" (xyz (B, N, 3), feats (B, N, 2C + 3)), what it wrote into its planes
         (train._redecode passes them again)."""
         if not self.cfg.field_from_points:
-            return super().decode_field(out, t, x, point_tokens, field_grad_scale, field_rows)
-        cfg = self.cfg
-        B, R, M = len(x), cfg.plane_res, cfg.n_local
-        out.plane_tokens = x[:, : 3 * M].view(B, 3, R, R, -1)
-        if field_rows == 0:
-            return
-        base = t.point_rgb.mean(1) if cfg.colour_from_points else None  # (B, 3)
-        rows = slice(0, B if field_rows is None else field_rows)
-        planes = scale_grad(out.plane_tokens[rows], field_grad_scale)
-        out.extras["base_colour"] = base
+            return ()
         xyz = out.nocs.detach() - 0.5  # where the points sit in the canonical frame: the NOCS, without its gradient
         feats = torch.cat([point_tokens, t.point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
         out.extras["field_points"] = (xyz, feats)
-        pts = (xyz[rows], scale_grad(feats[rows], field_grad_scale))
-        for k, v in self.gaussians(planes, None if base is None else base[rows], pts).items():
-            setattr(out, k, v)
+        return ((xyz[rows], scale_grad(feats[rows], field_grad_scale)),)

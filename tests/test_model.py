@@ -398,7 +398,12 @@ def test_scale_grad_keeps_the_value_and_scales_the_gradient():
      dict(text_mode="cross1"), dict(use_field=False, use_text=False, semantic_features=False)],
 )  # fmt: skip
 def test_ablations_build_and_backpropagate(kw):  # the variants' own: tests/test_variants.py
-    m = build(make_cfg(**kw)).train()
+    assert_builds_and_backpropagates(build(make_cfg(**kw)).train())
+
+
+def assert_builds_and_backpropagates(m):
+    """m (train mode) on a batch of 2: every output that exists is finite and reaches every trainable parameter,
+    and none of the frozen encoder's."""
     out = m(make_batch(2))
     loss = out.nocs.square().mean() + out.rot6d.square().mean() + out.translation.sum() + out.size.sum()
     if m.cfg.use_field:
@@ -408,6 +413,8 @@ def test_ablations_build_and_backpropagate(kw):  # the variants' own: tests/test
             loss = loss + out.features.square().sum()
     else:
         assert out.means is None and out.plane_tokens is None
+    if out.nocs_log_b is not None:
+        loss = loss + out.nocs_log_b.sum()
     loss.backward()
     trainable = [(n, p) for n, p in m.named_parameters() if p.requires_grad]
     missing = [n for n, p in trainable if p.grad is None]

@@ -8,7 +8,7 @@
   file holds the full Config and TrainConfig of each run, so a later change of a default does not move them.
 - `build_model` picks the class; LEGAU refuses a variant's Config; the plain model has none of the variant parts,
   and model.py's source names none of them; with every switch off, CoupledLEGAU computes exactly what LEGAU does
-  (its heads and decode_field are LEGAU's with the variants' branches: this catches the two drifting apart).
+  (its heads and decoder_inputs are LEGAU's with the variants' branches: this catches the two drifting apart).
 - A variant's checkpoint loads as its variant; each variant builds and backpropagates; the couplings start as the
   model without them and read the field where they say (a bilinear read by hand); `project_to_planes` is a
   scatter-mean (a loop over the points).
@@ -23,7 +23,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from test_model import bilinear_by_hand, make_batch, make_cfg
+from test_model import assert_builds_and_backpropagates, bilinear_by_hand, make_batch, make_cfg
 
 from legau_min.model import (
     LEGAU,
@@ -201,7 +201,7 @@ def test_the_plain_model_has_none_of_the_variant_parts():
 
 
 def test_with_every_switch_off_the_coupled_model_computes_what_legau_does():
-    """CoupledLEGAU.heads and decode_field repeat LEGAU's with the variants' branches: built with no switch on, it must give
+    """CoupledLEGAU.heads and decoder_inputs repeat LEGAU's with the variants' branches: built with no switch on, it must give
     the same weights, the same outputs and the same gradients, to the bit (field rows and the gradient scale on)."""
     cfg = make_cfg()
     b = make_batch(3)
@@ -254,21 +254,7 @@ def test_a_variant_checkpoint_loads_as_its_variant(tmp_path):
      dict(pose_reads_field=True, pose_heads="three")],
 )  # fmt: skip
 def test_variants_build_and_backpropagate(kw):
-    m = build(make_cfg(**kw)).train()
-    out = m(make_batch(2))
-    loss = out.nocs.square().mean() + out.rot6d.square().mean() + out.translation.sum() + out.size.sum()
-    if m.cfg.use_field:
-        loss = loss + out.means.sum() + out.scales.sum() + out.opacities.sum() + out.colors.sum() + out.quats.sum()
-        loss = loss + out.features.square().sum()
-    else:
-        assert out.means is None and out.plane_tokens is None
-    loss.backward()
-    trainable = [(n, p) for n, p in m.named_parameters() if p.requires_grad]
-    missing = [n for n, p in trainable if p.grad is None]
-    assert not missing, f"parameters without gradient: {missing}"
-    assert all(torch.isfinite(p.grad).all() for _, p in trainable)
-    assert all(p.grad is None for p in m.image_encoder.parameters())
-    assert not m.image_encoder.training  # train() leaves the frozen encoder in eval mode
+    assert_builds_and_backpropagates(build(make_cfg(**kw)).train())
 
 
 def test_couplings_start_as_the_model_without_them_and_read_the_field_where_they_say():
