@@ -47,6 +47,11 @@ COMMANDS = {
         "main",
         "the model on frames with corrupted masks and depth, sensor filter on and off",
     ),
+    "bench-field": (
+        "legau_min.field_bench",
+        "main",
+        "the field's floors on the Gaussian grid (perfect fields) and the anchor term's diagnosis",
+    ),
     "eval": ("legau_min.evaluate", "main", "pose and shape metrics of a checkpoint on held-out data"),
     "export-nocs": (
         "legau_min.nocs_format",

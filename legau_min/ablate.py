@@ -84,6 +84,16 @@ ARMS = {
         model={"nocs_second_pass": True},
     ),
     "pose_reads_field": Arm("the pose head reads the field over the whole cube", model={"pose_reads_field": True}),
+    # the field of this object (issue: a field that reconstructs the instance, not its category's average)
+    "observed": Arm(
+        "the observed points at their predicted NOCS, scattered into planes by a U-Net of their own",
+        model={"observed_planes": True},
+    ),  # fmt: skip
+    "observed_anchored": Arm(
+        "observed, and the means learn from the 3D terms alone (no rendered gradient)",
+        model={"observed_planes": True},
+        weights={"means_from_shape": True},
+    ),  # fmt: skip
     # pose of objects with a front (issue: camera and laptop within 5 degrees and 2 centimetres)
     "front": Arm(
         "t and s in metres / 0.2 m, the rotation's angle, three pose heads, a NOCS confidence",

@@ -30,7 +30,7 @@ RETRAIN = (
     "python -m legau_min train --config small --data data/legau_small --out runs/legau_small --steps 5000 --threads 1"
 )
 ADDED_SWITCHES = {"nocs_from_field": False, "nocs_second_pass": False, "pose_reads_field": False, "pose_heads": "one",
-                  "nocs_confidence": False}  # fmt: skip
+                  "nocs_confidence": False, "observed_planes": False, "observed_channels": 16}  # fmt: skip
 """Config fields added after version 3 whose value in an older file is known: the switches were off (they add
 modules; a file without them has none), so a missing one takes this value instead of failing."""
 SHIPPED_CHECKPOINT = Path(__file__).resolve().parent.parent / "data_samples" / "legau_small.pt"

@@ -45,7 +45,7 @@ from .categories import CATEGORY_NAMES
 from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
 from .errors import ArgumentParser, BadInput, check_int
 from .files import atomic_write
-from .metrics import METRIC_KEYS, chamfer_l1, metrics_from_errors, pose_errors
+from .metrics import METRIC_KEYS, chamfer_l1, chamfer_parts, metrics_from_errors, pose_errors, seen_points
 from .refine import refine_arg, resolve_refine
 
 TABLE_KEYS = ["AUC@IoU25", "AUC@IoU50", "AUC@IoU75", "VUS@5deg2cm", "VUS@5deg5cm", "VUS@10deg2cm", "VUS@10deg5cm"]
@@ -56,7 +56,11 @@ MIN_GAUSSIANS = 64  # fallback when no Gaussian reaches OPACITY_MIN
 ALPHA_MIN = 0.5  # a rendered pixel with alpha above this is inside the predicted silhouette
 FIELD_KEYS = ["silhouette_iou", "depth_err_masked", "psnr_masked", "psnr_flat_oracle"]
 """Per-sample field metrics (means over the supervision views), in per_sample, per_category and overall."""
-SHAPE_KEYS = ["chamfer_l1", "chamfer_l1_medoid"]
+SHAPE_KEYS = ["chamfer_l1", "chamfer_l1_medoid", "chamfer_l1_other", "chamfer_visible", "chamfer_hidden",
+              "chamfer_visible_medoid", "chamfer_hidden_medoid"]  # fmt: skip
+"""Per-sample shape metrics (Chamfer-L1, canonical units): the Gaussians against the instance's own surface, the
+medoid shape against it, the Gaussians against another instance of the category (`other_instances`), and the
+Gaussians' and the medoid's Chamfer to the seen and the hidden part of the surface (metrics.chamfer_parts)."""
 MEDOID_SEEDS = 16  # the canonical medoid is chosen among the training shape seeds 0 .. MEDOID_SEEDS - 1
 
 
@@ -331,28 +335,50 @@ def summarise(per: dict) -> dict:
             if s.any():
                 per_cat[label] = {**_group_metrics(per["iou"][s], per["rot_deg"][s], per["trans_cm"][s]),
                                   **_group_means(per, s), "share": float(s.sum() / sel.sum())}  # fmt: skip
+    for m in per_cat.values():  # how much closer the field is to its own instance than to another one
+        if "chamfer_l1_other" in m:
+            if np.isnan(m["chamfer_l1_other"]):  # the split holds one instance of the category: nothing to compare
+                m["chamfer_l1_other"] = m["own_other_ratio"] = None
+            else:
+                m["own_other_ratio"] = m["chamfer_l1"] / m["chamfer_l1_other"]
     overall = metrics_from_errors(per["iou"], per["rot_deg"], per["trans_cm"], cats)
-    for k in ["rot_deg_mean", "trans_cm_mean", "iou_mean"] + SHAPE_KEYS + FIELD_KEYS:
-        if k in per_cat[names[0]]:
-            overall[k] = float(np.mean([per_cat[n][k] for n in names]))
+    for k in ["rot_deg_mean", "trans_cm_mean", "iou_mean"] + SHAPE_KEYS + ["own_other_ratio"] + FIELD_KEYS:
+        vals = [per_cat[n][k] for n in names if per_cat[n].get(k) is not None and not np.isnan(per_cat[n][k])]
+        if k in per_cat[names[0]] and vals:  # a category without another instance has no ratio: skipped
+            overall[k] = float(np.mean(vals))
     overall["n"] = int(len(cats))
     if "empty" in per:
         overall["empty_fields"] = int(np.sum(per["empty"]))
     return {"overall": overall, "per_category": per_cat}
 
 
+def other_instances(category_id) -> np.ndarray:
+    """(I,) int64: for each instance of a split (category_id (I,)), the next instance id of the same category, after
+    the last the first (deterministic: the split's own order); -1 where the category has no other instance."""
+    cats = np.asarray(category_id)
+    other = np.full(len(cats), -1, np.int64)
+    for c in np.unique(cats):
+        ids = np.flatnonzero(cats == c)
+        if len(ids) > 1:
+            other[ids] = np.roll(ids, -1)
+    return other
+
+
 def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | None = None, seed: int = 0,
                      field_metrics: bool = True, refine=0) -> dict:  # fmt: skip
-    """Score (Batch, image_features or None, instance surfaces (B, 2048, 3) or None) triples.
+    """Score (Batch, image_features or None, instance surfaces (B, 2048, 3) or None[, other surfaces]) tuples.
 
+    The optional fourth entry: a list of B (2048, 3) surfaces of another instance of each sample's category, or
+    None where the split has no other (`other_instances`); with it `chamfer_l1_other` is reported (NaN for None).
     medoids: {category id: (2048, 3)} shape reference (e.g. canonical_medoid_surfaces()); without it no Chamfer
-    is reported. field_metrics: render the field from the supervision views for FIELD_KEYS (models with a
+    is reported. The seen and hidden parts of each surface (`chamfer_visible`, `chamfer_hidden`, and the medoid's)
+    are defined by metrics.seen_points from the batch's NOCS targets of the points on the object. field_metrics: render the field from the supervision views for FIELD_KEYS (models with a
     field: one render per supervision view and sample; False skips it). refine: test-time refinement steps (or a
     refine.RefineConfig), see predict_batch.
     Returns {"overall", "per_category", "per_sample"} (per_sample: numpy arrays, one entry per sample), and with
     refinement "refine_s", the seconds spent refining (batched).
     """
-    keys = ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", "chamfer_l1", "chamfer_l1_medoid",
+    keys = ("category", "sym", "handle_visible", "iou", "rot_deg", "trans_cm", *SHAPE_KEYS,
             "empty", *FIELD_KEYS, "R", "t", "size", "gt_R", "gt_t", "gt_size", "index")  # fmt: skip
     acc = {k: [] for k in keys}
     medoid_cache = {}
@@ -360,7 +386,8 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
     if refine and not model.cfg.use_field:
         raise BadInput("--refine needs a model with a field (Gaussians to render); this one has use_field=False")
     model.eval()
-    for b, feats, surfaces in batches:
+    for b, feats, surfaces, *rest in batches:
+        others = rest[0] if rest else None
         p = predict_batch(model, b, pose_from, feats, seed=seed + n_done, field=field_metrics, refine=refine)
         refine_s += p.get("refine_s", 0.0)
         e = pose_errors(p["R"], p["t"], p["size"], b.R.numpy(), b.t.numpy(), b.size.numpy(), b.sym)
@@ -376,11 +403,26 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
         if "surface" in p and surfaces is not None:
             for i in range(len(b)):
                 acc["chamfer_l1"].append(float(chamfer_l1(p["surface"][i], surfaces[i])))
+                on = np.ones(b.nocs.shape[1], bool) if b.point_on_object is None else b.point_on_object[i].numpy()
+                seen = (
+                    seen_points(surfaces[i], b.nocs[i].numpy()[on] - 0.5)
+                    if on.any()
+                    else np.zeros(len(surfaces[i]), bool)
+                )
+                parts = chamfer_parts(p["surface"][i], surfaces[i], seen)
+                acc["chamfer_visible"].append(parts["visible"])
+                acc["chamfer_hidden"].append(parts["hidden"])
+                if others is not None:
+                    o = others[i]
+                    acc["chamfer_l1_other"].append(float("nan") if o is None else float(chamfer_l1(p["surface"][i], o)))
                 if medoids is not None:  # one value per instance: computed once, then reused
                     key = (int(b.category_id[i]), int(b.instance_id[i]))
                     if key not in medoid_cache:
                         medoid_cache[key] = float(chamfer_l1(medoids[key[0]], surfaces[i]))
                     acc["chamfer_l1_medoid"].append(medoid_cache[key])
+                    mp = chamfer_parts(medoids[key[0]], surfaces[i], seen)  # the same seen points as the field's
+                    acc["chamfer_visible_medoid"].append(mp["visible"])
+                    acc["chamfer_hidden_medoid"].append(mp["hidden"])
             acc["empty"] += p["empty"]
         for k in FIELD_KEYS:
             if k in p:
@@ -388,7 +430,8 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
         n_done += len(b)
     per = {k: np.asarray(v) for k, v in acc.items() if len(v)}
     if "chamfer_l1_medoid" not in per:
-        per.pop("chamfer_l1", None)
+        for k in SHAPE_KEYS:
+            per.pop(k, None)
     res = summarise(per)
     res["per_sample"] = per
     if refine:
@@ -402,13 +445,15 @@ def evaluate_indices(model, ds, indices, pose_from: str = "head", features=None,
     medoids, field_metrics and refine as in `evaluate_batches`)."""
     indices = np.asarray(indices, dtype=np.int64)
     surf = ds.instances["surface"]
+    other = other_instances(ds.instances["category_id"])
 
     def gen():
         for i in range(0, len(indices), batch_size):
             idx = indices[i : i + batch_size]
             b = ds.batch(idx)
             f = None if features is None else torch.from_numpy(np.ascontiguousarray(features[idx])).float()
-            yield b, f, surf[b.instance_id.numpy()]
+            ids = b.instance_id.numpy()
+            yield b, f, surf[ids], [None if other[j] < 0 else surf[other[j]] for j in ids]
 
     res = evaluate_batches(model, gen(), pose_from, medoids, seed, field_metrics, refine)
     res["per_sample"]["index"] = indices
@@ -442,29 +487,44 @@ def format_tables(res: dict, title: str = "") -> str:
            table(have(ACC_KEYS) + [("rot err (deg)", "rot_deg_mean"), ("rot median (deg)", "rot_deg_median"),
                                    ("trans err (cm)", "trans_cm_mean")], lambda m, k: pct(m, k) if k in ACC_KEYS else cm(m, k))]  # fmt: skip
     shape_cols = [("Chamfer Gaussians", "chamfer_l1"), ("Chamfer medoid shape", "chamfer_l1_medoid"),
+                  ("Chamfer to another instance", "chamfer_l1_other"), ("own / other", "own_other_ratio"),
+                  ("hidden part", "chamfer_hidden"), ("hidden part, medoid", "chamfer_hidden_medoid"),
+                  ("seen part", "chamfer_visible"), ("seen part, medoid", "chamfer_visible_medoid"),
                   ("empty fields", "empty_fields"), ("silhouette IoU", "silhouette_iou"),
                   ("depth error masked", "depth_err_masked"),
                   ("PSNR masked (dB)", "psnr_masked"), ("PSNR flat oracle (dB)", "psnr_flat_oracle")]  # fmt: skip
     shape_cols = [(c, k) for c, k in shape_cols if k in res["overall"]]
     digits = {
-        "chamfer_l1": 4,
-        "chamfer_l1_medoid": 4,
+        **{k: 4 for k in SHAPE_KEYS},
+        "own_other_ratio": 2,
         "silhouette_iou": 3,
         "depth_err_masked": 4,
         "psnr_masked": 2,
         "psnr_flat_oracle": 2,
     }
 
+    lonely = [n for n, m in res["per_category"].items() if "chamfer_l1_other" in m and m["chamfer_l1_other"] is None]
+
     def shape_fmt(m, k):
-        return "" if k not in m else str(m[k]) if k == "empty_fields" else f"{m[k]:.{digits[k]}f}"
+        if k not in m:
+            return ""
+        if m[k] is None:
+            return "none (1)"
+        return str(m[k]) if k == "empty_fields" else f"{m[k]:.{digits[k]}f}"
 
     if shape_cols:
         out += ["", "Shape and field: Chamfer-L1 (canonical units, diagonal 1) of the opaque Gaussians and of the "
-                "category's medoid training shape to the true surface; the field rendered from the supervision views: "
+                "category's medoid training shape to the true surface, of the Gaussians to the next instance of the "
+                "category in the split (own / other: the ratio of the category's means; below 1 the field is closer "
+                "to its own object than to another), and of both to the seen and the hidden part of the surface "
+                "(seen: within 0.02 of an observed point); the field rendered from the supervision views: "
                 "silhouette IoU (alpha > 0.5), the depth error (canonical units) inside the true mask where alpha > "
                 "0.5, and RGB PSNR inside the true mask, against a flat-colour oracle (each view in the object's true "
                 "mean colour):",
                 "", table(shape_cols, shape_fmt)]  # fmt: skip
+        if lonely:
+            out += ["", f"(1) {', '.join(lonely)}: the split holds one instance of the category, so there is no other "
+                    "instance to compare the field with."]  # fmt: skip
     return "\n".join(out).strip() + "\n"
 
 

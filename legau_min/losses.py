@@ -502,6 +502,13 @@ class LossWeights:
     is the harmonic mean of the categories' middle diagonals: the average centimetre costs what it did.
     `rotation_form` "angle" scores the decoded rotation (`rotation_angle_loss`) instead of the raw 6D output.
     `confidence` weighs the NOCS confidences' NLL, which reaches only their own head (variants.NOCSConfidence).
+
+    `means_from_shape` stops the rendered terms' gradient to the Gaussians' means (their opacities, scales,
+    rotations and colours still get it), so the means learn from the anchor term alone, whose target is where they
+    belong (the centroid of the surface in each cell). Without it the anchor does not move: in the shipped
+    checkpoint the SSIM term's gradient on the decoder's offset rows is 2.8 times the anchor's, and the learned
+    offsets (anchor L1 0.0332 on val) are barely better than none (0.0341) and far from the category's own
+    template (0.0251; `python -m legau_min bench-field`, data_samples/results/field.md).
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
@@ -522,6 +529,7 @@ class LossWeights:
     rotation_form: str = "6d"  # "6d": L1 on the raw 6D output (paper); "angle": the decoded rotation's geodesic angle
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
     feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)
+    means_from_shape: bool = False  # the Gaussians' means learn from the 3D terms alone (no rendered gradient)
 
     def __post_init__(self):
         if self.rotation_form not in ROTATION_FORMS:

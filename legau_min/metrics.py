@@ -433,3 +433,63 @@ def chamfer_l1(a, b, chunk: int = 512) -> np.ndarray:
 
     out = 0.5 * (one_way(a, b) + one_way(b, a))
     return out[0] if single else out
+
+
+SEEN_TOL = 0.02
+"""Canonical units (object diagonal 1): a true-surface point within this distance of an observed point's true
+canonical position was seen in the crop (`seen_points`). About the observed points' spacing (their 90th-percentile
+nearest-neighbour distance is 0.018-0.027 on the val crops), a third of a 16^3 grid cell."""
+
+
+def nearest(p, q, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:
+    """For each point of p (N, 3): the distance to its nearest point of q (M, 3) and that point's index.
+
+    Returns (dist (N,) float64, index (N,) int64); exact (brute force in chunks of `chunk` rows of p, as chamfer_l1).
+    """
+    p, q = np.asarray(p, dtype=np.float64), np.asarray(q, dtype=np.float64)
+    if p.ndim != 2 or q.ndim != 2 or p.shape[-1] != 3 or q.shape[-1] != 3 or not len(p) or not len(q):
+        raise ValueError(f"nearest needs non-empty point sets (N, 3) and (M, 3), got {p.shape} and {q.shape}")
+    q2 = (q * q).sum(-1)[None]
+    dist, index = [], []
+    for i in range(0, len(p), chunk):
+        pc = p[i : i + chunk]
+        d2 = (pc * pc).sum(-1)[:, None] + q2 - 2 * pc @ q.T
+        j = d2.argmin(1)
+        index.append(j)
+        dist.append(np.sqrt(np.maximum(d2[np.arange(len(pc)), j], 0.0)))
+    return np.concatenate(dist), np.concatenate(index)
+
+
+def seen_points(surface, observed, tol: float = SEEN_TOL) -> np.ndarray:
+    """(P,) bool: which true-surface points were seen in the crop at the true pose.
+
+    surface (P, 3): the instance's true surface, canonical; observed (N, 3): the true canonical positions of the
+    crop's points on the object (its NOCS targets - 0.5). Seen = within `tol` of an observed point: the visible part
+    of the surface, which a field can copy from the observation; the rest is what it has to complete. A wall
+    thinner than tol counts as seen on both faces.
+    """
+    return nearest(surface, observed)[0] < tol
+
+
+def chamfer_parts(pred, surface, seen) -> dict[str, float]:
+    """Chamfer-L1 of `pred` (K, 3) to the seen and to the hidden part of the true surface (P, 3), seen (P,) bool.
+
+    Each part's Chamfer is `chamfer_l1`'s formula between the part's surface points and the predicted points whose
+    nearest true-surface point lies in that part: (mean over the part's surface points of the distance to the
+    nearest predicted point + mean over those predicted points of the distance to the nearest surface point) / 2.
+    The two parts partition both sums, so a field is scored on what it copied (visible) and on what it completed
+    (hidden). A part with no predicted point assigned scores its first mean alone; a part with no surface point is
+    NaN. Returns {"visible", "hidden"}.
+    """
+    seen = np.asarray(seen, dtype=bool)
+    to_pred = nearest(surface, pred)[0]  # (P,) each surface point to the prediction
+    from_pred, owner = nearest(pred, surface)  # (K,) each predicted point to the surface, and which point
+    out = {}
+    for name, part in (("visible", seen), ("hidden", ~seen)):
+        if not part.any():
+            out[name] = float("nan")
+            continue
+        comp = float(to_pred[part].mean())
+        mine = part[owner]
+        out[name] = 0.5 * (comp + (float(from_pred[mine].mean()) if mine.any() else comp))
+    return out

@@ -402,6 +402,8 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         decoded = out  # its Gaussians reach the trunk at `scale`
         if split:  # the splatted samples again, behind the rendering factor
             out = replace(out, **_redecode(model, out, S, w.render_to_trunk))
+        if w.means_from_shape:  # the means learn from the 3D terms alone (LossWeights.means_from_shape)
+            out, decoded = replace(out, means=out.means.detach()), replace(decoded, means=decoded.means.detach())
         rows = torch.arange(S, device=b.sup_rgb.device)
         v = torch.as_tensor(views, device=rows.device)
         h, w_ = b.sup_rgb.shape[-2:]
@@ -412,6 +414,7 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         rg = r  # the render whose depth and silhouette are scored
         if g != w.render_to_trunk:  # depth and silhouette from a render of their own, behind their own factor
             geo = decoded if g == scale else replace(out, **_redecode(model, out, S, g))
+            geo = replace(geo, means=geo.means.detach()) if w.means_from_shape else geo
             rg = render_gaussians(replace(geo, features=None), rows, vm, Ks, w_, h, backend=tc.splat_backend)
         mask = b.sup_mask[rows[:, None], v]
         terms.update(rgb_losses(r["rgb"], b.sup_rgb[rows[:, None], v]))

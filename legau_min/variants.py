@@ -51,13 +51,13 @@ import torch.nn.functional as F
 
 from .model import (
     LEGAU,
-    PLANE_AXES,
     Config,
     GaussianDecoder,
     NOCSHead,
     PoseHead,
     interp_matrix,
     mlp,
+    project_to_planes,
     sample_triplane,
     sample_triplane_grid,
     scale_grad,
@@ -210,25 +210,6 @@ class NOCSConfidence(nn.Module):
 # --------------------------------------------------------------------------------------------------
 
 
-def project_to_planes(xyz: torch.Tensor, feats: torch.Tensor, res: int) -> torch.Tensor:
-    """Scatter-mean point features into the three planes: the inverse of `sample_triplane`'s read (ConvONet).
-
-    xyz: (B, N, 3) canonical positions in [-0.5, 0.5]^3 (outside: held at the border texel); feats: (B, N, D).
-    Returns (B, 3, res, res, D) channels last, [b, p, row j (v), column i (u)] with (u, v) = PLANE_AXES[p] as in
-    `sample_triplane`: texel (j, i) of plane p holds the mean feature of the points whose projection falls in it
-    (nearest texel), zero where none does.
-    """
-    B, N, D = feats.shape
-    cells = ((xyz + 0.5) * res).floor().long().clamp(0, res - 1)  # (B, N, 3) texel index per axis
-    out = []
-    for a, b in PLANE_AXES:
-        k = cells[..., b] * res + cells[..., a]  # (B, N): row v = axis b, column u = axis a
-        total = feats.new_zeros(B, res * res, D).scatter_add_(1, k[..., None].expand(-1, -1, D), feats)
-        count = feats.new_zeros(B, res * res).scatter_add_(1, k, torch.ones_like(k, dtype=feats.dtype))
-        out.append((total / count.clamp_min(1)[..., None]).view(B, res, res, D))
-    return torch.stack(out, 1)
-
-
 class PointsDecoder(GaussianDecoder):
     """The Gaussian decoder that also writes the observation into its planes (Config.field_from_points; ConvONet).
 
@@ -255,7 +236,7 @@ class PointsDecoder(GaussianDecoder):
             )
         planes = self.planes(plane_tokens)
         Rf = planes.shape[2]
-        obs = project_to_planes(points[0], self.from_points(points[1]), Rf)  # (B, 3, R', R', C_F)
+        obs = project_to_planes(points[0], self.from_points(points[1]), Rf)[0]  # (B, 3, R', R', C_F)
         obs = self.points_context(obs.flatten(0, 1).permute(0, 3, 1, 2)).permute(0, 2, 3, 1)
         return self.attributes(planes + obs.reshape(planes.shape), base_colour)
 
@@ -322,7 +303,7 @@ class CoupledLEGAU(LEGAU):
         extras hold "field_points" (xyz (B, N, 3), feats (B, N, 2C + 3)), what it wrote into its planes
         (train._redecode passes them again)."""
         if not self.cfg.field_from_points:
-            return ()
+            return super().decoder_inputs(out, t, point_tokens, rows, field_grad_scale)
         xyz = out.nocs.detach() - 0.5  # where the points sit in the canonical frame: the NOCS, without its gradient
         feats = torch.cat([point_tokens, t.point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
         out.extras["field_points"] = (xyz, feats)

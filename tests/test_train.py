@@ -472,3 +472,27 @@ def test_bled_points_get_no_nocs_target_in_training(tmp_path, enc, data):
     got = loss_terms(model, flagged, feats, targets, views, tc)["nocs"]
     want = nocs_loss(out.nocs, b.nocs, b.sym, flagged.point_on_object, beta=tc.weights.nocs_beta)
     assert torch.allclose(got, want) and not torch.allclose(got, plain)
+
+
+def test_means_from_shape_stops_the_rendered_gradient_to_the_means_only(tmp_path, enc, data):
+    """LossWeights.means_from_shape: each rendered term's gradient on the decoder's offset rows (the only output rows
+    that move the means) is zero, the anchor's is not, and the rendered terms still reach the opacity row."""
+    torch.manual_seed(0)
+    out_rows = {}
+    for on in (False, True):
+        tc = tiny_tc(tmp_path, weights=LossWeights(means_from_shape=on))
+        torch.manual_seed(0)
+        model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+        torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)  # past initialisation: every row carries a gradient
+        idx, views = step_choices(0, tc, len(data), 8)
+        b, feats, targets = data.batch(idx)
+        terms = loss_terms(model, b, feats, targets, views, tc)
+        w = model.gaussians.out.weight
+        for k in ("anchor", "rgb_ssim", "depth", "mask"):
+            (g,) = torch.autograd.grad(terms[k], [w], retain_graph=True)
+            out_rows[on, k] = (float(g[:3].norm()), float(g[10].norm()))  # offset rows, opacity row
+    for k in ("rgb_ssim", "depth", "mask"):
+        assert out_rows[False, k][0] > 0 and out_rows[True, k][0] == 0.0
+        assert out_rows[True, k][1] == pytest.approx(out_rows[False, k][1], rel=1e-5)  # opacity: as before
+    assert out_rows[True, "anchor"][0] == pytest.approx(out_rows[False, "anchor"][0], rel=1e-6)
+    assert out_rows[True, "anchor"][0] > 0

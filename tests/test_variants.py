@@ -33,6 +33,7 @@ from legau_min.model import (
     GaussianDecoder,
     NOCSHead,
     PoseHead,
+    project_to_planes,
     sample_triplane,
     sample_triplane_grid,
     variant_switches,
@@ -46,7 +47,6 @@ from legau_min.variants import (
     SecondPassNOCSHead,
     ThreePoseHeads,
     build_model,
-    project_to_planes,
 )
 
 torch.set_num_threads(1)
@@ -66,7 +66,7 @@ ARMS = {
 STUDY_WEIGHTS = ("pose_heads_three", "nocs_confidence", "pose_heads_three_nocs_confidence")
 """Arms trained with the front-pose study's LossWeights(pose_length=0.2, rotation_form="angle"), held in the arm."""
 VARIANT_NAMES = ("self.second", "def correct", "self.from_field", "field_mix", "read_centres", "FIELD_READ",
-                 "points_context", "project_to_planes", "nocs_first", "field_points", "NOCSConfidence",
+                 "points_context", "nocs_first", "NOCSConfidence",
                  "self.nocs_confidence", "out_R", "out_t", "out_s", 'pose_heads == "three"')  # fmt: skip
 """What model.py held of the variants (PoseHead's own `from_points`, MLP(P), is not one of them)."""
 
@@ -195,7 +195,12 @@ def test_the_plain_model_has_none_of_the_variant_parts():
     assert not [n for n in names if n.split(".")[-1] in ("out_R", "out_t", "out_s")]
     assert m(make_batch(2)).nocs_log_b is None  # the field stays, for estimators.py and train.py
     assert list(inspect.signature(PoseHead.forward).parameters) == ["self", "tokens", "interp", "nocs", "points"]
-    assert list(inspect.signature(GaussianDecoder.forward).parameters) == ["self", "plane_tokens", "base_colour"]
+    assert list(inspect.signature(GaussianDecoder.forward).parameters) == [
+        "self",
+        "plane_tokens",
+        "base_colour",
+        "points",
+    ]
     src = (ROOT / "legau_min" / "model.py").read_text()
     assert not [w for w in VARIANT_NAMES if w in src], [w for w in VARIANT_NAMES if w in src]
 
@@ -335,7 +340,7 @@ def test_field_from_points_writes_the_points_where_their_nocs_says():
         assert torch.equal(xyz, out.nocs - 0.5) and feats.shape == (2, m.cfg.n_points, 2 * m.cfg.width + 3)
         dec = m.gaussians
         planes = dec.planes(out.plane_tokens)
-        obs = project_to_planes(xyz, dec.from_points(feats), planes.shape[2])
+        obs = project_to_planes(xyz, dec.from_points(feats), planes.shape[2])[0]
         obs = torch.nn.functional.conv2d(obs.flatten(0, 1).permute(0, 3, 1, 2), dec.points_context.weight,
                                          dec.points_context.bias, padding=1).permute(0, 2, 3, 1)  # fmt: skip
         again = dec.attributes(planes + obs.reshape(planes.shape), out.extras["base_colour"])
@@ -353,7 +358,7 @@ def test_project_to_planes_is_a_scatter_mean_by_a_loop_and_reads_back_where_samp
     B, N, D, R = 2, 50, 3, 4
     xyz = torch.rand(B, N, 3, generator=g, dtype=torch.float64) - 0.5
     f = torch.randn(B, N, D, generator=g, dtype=torch.float64)
-    P = project_to_planes(xyz, f, R)
+    P, count = project_to_planes(xyz, f, R)
     for b in range(B):
         for p, (a, c) in enumerate(PLANE_AXES):
             acc: dict = {}
@@ -364,8 +369,9 @@ def test_project_to_planes_is_a_scatter_mean_by_a_loop_and_reads_back_where_samp
                 for i in range(R):
                     want = torch.stack(acc[(j, i)]).mean(0) if (j, i) in acc else torch.zeros(D, dtype=f.dtype)
                     assert torch.allclose(P[b, p, j, i], want)
+                    assert count[b, p, j, i] == len(acc.get((j, i), []))
     one = torch.tensor([[[0.2, -0.4, 0.0]]], dtype=torch.float64)  # at a texel centre of R = 5 on every axis
-    P1 = project_to_planes(one, torch.ones(1, 1, 1, dtype=torch.float64), 5)  # (1, 3, 5, 5, 1)
+    P1 = project_to_planes(one, torch.ones(1, 1, 1, dtype=torch.float64), 5)[0]  # (1, 3, 5, 5, 1)
     read = sample_triplane(P1.permute(0, 1, 4, 2, 3), one)  # the three planes' values at the point, summed
     assert torch.allclose(read, torch.full((1, 1, 1), 3.0, dtype=torch.float64))
 
