@@ -163,6 +163,29 @@ def anchor_diagnosis(model, ds, train_instances: dict, n_samples: int = 96, fit_
     return res
 
 
+def offset_gradients(model, data, tc, steps=range(4000, 4004)) -> dict[str, float]:
+    """{term: mean norm of its weighted gradient on the decoder's three offset output rows (weights and biases)}, over
+    the training batches of `steps` (train.step_choices, the trainer's loss_terms and factors): which terms move the
+    Gaussians' means, and how hard, where Adam scales every row's step by its total gradient."""
+    from .losses import term_factors
+    from .train import loss_terms, step_choices
+
+    model.train()
+    factors, dec, acc = term_factors(tc.weights), model.gaussians, {}
+    for step in steps:
+        idx, views = step_choices(step, tc, len(data), data.targets.shape[1])
+        b, feats, targets = data.batch(idx)
+        terms = loss_terms(model, b, feats, targets, views, tc)
+        for k, v in terms.items():
+            g = torch.autograd.grad(
+                factors[k] * v, [dec.out.weight, dec.out.bias], retain_graph=True, allow_unused=True
+            )
+            if g[0] is not None:
+                acc.setdefault(k, []).append(float(torch.cat([g[0][:3].flatten(), g[1][:3]]).norm()))
+    model.eval()
+    return {k: float(np.mean(v)) for k, v in acc.items()}
+
+
 def main(argv=None) -> int:
     ap = ArgumentParser(prog="python -m legau_min bench-field", description=__doc__.split("\n")[0])
     ap.add_argument("--data", default="data/t", help="dataset root (default data/t)")
@@ -185,7 +208,7 @@ def main(argv=None) -> int:
     if a.checkpoint:
         from .checkpoints import load_checkpoint
 
-        model, _ = load_checkpoint(a.checkpoint)
+        model, blob = load_checkpoint(a.checkpoint)
         if not model.cfg.use_field:
             print(f"{a.checkpoint}: no field, no anchor diagnosis")
             return 0
@@ -195,4 +218,15 @@ def main(argv=None) -> int:
               f"{r['learned']:.4f}, every offset zero {r['zero']:.4f}, the category's template offsets "
               f"{r['template']:.4f}; one sample's offset rows fitted to it: {r['fit_one_start']:.4f} -> "
               f"{r['fit_one']:.4f} (zero offsets {r['fit_one_zero']:.4f})")  # fmt: skip
+        from .encoder import load_feature_pca
+        from .train import TrainConfig, TrainData
+
+        data = TrainData(a.train_data, "train", model.image_encoder, load_feature_pca(model.cfg.image_encoder))
+        from .losses import LossWeights
+
+        saved = (blob.get("train_config") or {}).get("weights") or {}  # the loss weights the checkpoint trained with
+        tc = TrainConfig(data=a.train_data, weights=LossWeights(**saved))
+        g = offset_gradients(model, data, tc)
+        print("gradient norm on the decoder's offset rows, per weighted term (training batches of steps 4000-4003): "
+              + ", ".join(f"{k} {v:.3f}" for k, v in sorted(g.items(), key=lambda kv: -kv[1])))  # fmt: skip
     return 0
