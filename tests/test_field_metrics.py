@@ -4,7 +4,8 @@
 - evaluate.other_instances (the next instance of the category, none for a lonely one) and what eval reports for a
   category with one instance (none and a note, not an error);
 - field_bench.floor_points / grid_floors (the perfect fields) and template_offsets against loops;
-- model.ObservedPlanes: starts as the plain decoder, reads the points, and sends the trunk only its factor;
+- variants.ObservedPlanes (Config.observed_planes): starts as the plain decoder, reads the points, and sends the trunk
+  only its factor;
 - LossWeights.means_from_shape: the rendered terms stop reaching the means, the anchor still does.
 """
 
@@ -24,7 +25,7 @@ from test_model import make_batch, make_cfg  # noqa: E402
 from legau_min.evaluate import format_tables, other_instances, summarise  # noqa: E402
 from legau_min.field_bench import floor_points, grid_floors, template_offsets  # noqa: E402
 from legau_min.metrics import chamfer_l1, chamfer_parts, nearest, seen_points  # noqa: E402
-from legau_min.model import LEGAU  # noqa: E402
+from legau_min.variants import build_model  # noqa: E402
 
 torch.set_num_threads(1)
 
@@ -139,7 +140,7 @@ def test_template_offsets_by_a_loop():
 
 def test_observed_planes_start_as_the_plain_decoder_then_read_the_points_behind_the_trunk_factor():
     torch.manual_seed(0)
-    m = LEGAU(make_cfg(observed_planes=True)).eval()
+    m = build_model(make_cfg(observed_planes=True)).eval()
     b = make_batch(2)
     out = m(b)
     xyz, feats = out.extras["field_points"]

@@ -33,7 +33,6 @@ from legau_min.model import (
     GaussianDecoder,
     NOCSHead,
     PoseHead,
-    project_to_planes,
     sample_triplane,
     sample_triplane_grid,
     variant_switches,
@@ -47,6 +46,7 @@ from legau_min.variants import (
     SecondPassNOCSHead,
     ThreePoseHeads,
     build_model,
+    project_to_planes,
 )
 
 torch.set_num_threads(1)
@@ -60,13 +60,15 @@ ARMS = {
     "field_from_points": {"field_from_points": True},
     "pose_heads_three": {"pose_heads": "three"},
     "nocs_confidence": {"nocs_confidence": True},
+    "observed_planes": {"observed_planes": True},
     "nocs_confidence_default_weights": {"nocs_confidence": True},
     "pose_heads_three_nocs_confidence": {"pose_heads": "three", "nocs_confidence": True},
 }
 STUDY_WEIGHTS = ("pose_heads_three", "nocs_confidence", "pose_heads_three_nocs_confidence")
 """Arms trained with the front-pose study's LossWeights(pose_length=0.2, rotation_form="angle"), held in the arm."""
 VARIANT_NAMES = ("self.second", "def correct", "self.from_field", "field_mix", "read_centres", "FIELD_READ",
-                 "points_context", "nocs_first", "NOCSConfidence",
+                 "points_context", "project_to_planes", "nocs_first", "field_points", "NOCSConfidence",
+                 "ObservedPlanes", "self.observed ",
                  "self.nocs_confidence", "out_R", "out_t", "out_s", 'pose_heads == "three"')  # fmt: skip
 """What model.py held of the variants (PoseHead's own `from_points`, MLP(P), is not one of them)."""
 
@@ -188,19 +190,14 @@ def test_build_model_picks_the_class_and_legau_refuses_a_variant():
 def test_the_plain_model_has_none_of_the_variant_parts():
     m = build(make_cfg())
     names = [n for n, _ in m.named_modules()] + list(m.state_dict()) + [n for n, _ in m.named_buffers()]
-    for part in ("second", "from_field", "field_mix", "read_centres", "points_context"):
+    for part in ("second", "from_field", "field_mix", "read_centres", "points_context", "observed"):
         assert not [n for n in names if part in n.split(".")], part
     assert not hasattr(m.gaussians, "from_points") and not hasattr(m.nocs_head, "correct")
     assert not hasattr(m.pose_head, "FIELD_READ") and not hasattr(m, "nocs_confidence")
     assert not [n for n in names if n.split(".")[-1] in ("out_R", "out_t", "out_s")]
     assert m(make_batch(2)).nocs_log_b is None  # the field stays, for estimators.py and train.py
     assert list(inspect.signature(PoseHead.forward).parameters) == ["self", "tokens", "interp", "nocs", "points"]
-    assert list(inspect.signature(GaussianDecoder.forward).parameters) == [
-        "self",
-        "plane_tokens",
-        "base_colour",
-        "points",
-    ]
+    assert list(inspect.signature(GaussianDecoder.forward).parameters) == ["self", "plane_tokens", "base_colour"]
     src = (ROOT / "legau_min" / "model.py").read_text()
     assert not [w for w in VARIANT_NAMES if w in src], [w for w in VARIANT_NAMES if w in src]
 
