@@ -14,6 +14,9 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
     text_cross1   the paper's text conditioning: cross-attention to the one prompt token
     no_render     the field's tokens kept, no rendered and no 3D losses (render_objects=0, field_samples=0): the
                   decoder never trains
+    observed, observed_anchored, anchored
+                  the field of this object (data_samples/results/field.md): the observed points in the planes
+                  (observed_planes, a variant), the means learning from the 3D terms alone (means_from_shape), both
     nocs_pose     `full`'s checkpoints, pose by NOCS + RANSAC Umeyama instead of the pose head
     <arm>_refineN `<arm>`'s checkpoints, head pose refined for N steps through the field (refine.py)
 
@@ -94,6 +97,9 @@ ARMS = {
         model={"observed_planes": True},
         weights={"means_from_shape": True},
     ),  # fmt: skip
+    "anchored": Arm(
+        "the means learn from the 3D terms alone (no rendered gradient)", weights={"means_from_shape": True}
+    ),
     # pose of objects with a front (issue: camera and laptop within 5 degrees and 2 centimetres)
     "front": Arm(
         "t and s in metres / 0.2 m, the rotation's angle, three pose heads, a NOCS confidence",

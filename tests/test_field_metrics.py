@@ -173,3 +173,20 @@ def test_observed_planes_refuse_field_from_points():
 
     with pytest.raises(ValueError, match="choose one"):
         Config.tiny(observed_planes=True, field_from_points=True)
+
+
+def test_bench_field_prints_the_floors_and_the_anchor_diagnosis(capsys):
+    """The command on the shipped sample data: the floors table for every category, then the anchor diagnosis, in which
+    fitting one sample's offset rows lowers its anchor L1, and the per-term gradients on those rows."""
+    from legau_min.data import SAMPLES_DIR
+    from legau_min.field_bench import main
+
+    assert main(["--data", str(SAMPLES_DIR), "--split", "val", "--train-data", str(SAMPLES_DIR),
+                 "--checkpoint", str(SAMPLES_DIR.parent / "legau_small.pt"), "--samples", "6"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    for name in ("bottle", "bowl", "camera", "can", "laptop", "mug"):
+        assert f"| {name} | 2 |" in out
+    line = next(x for x in out.splitlines() if x.startswith("anchor L1"))
+    start, fitted = (float(v) for v in line.split("fitted to it: ")[1].split(" (")[0].split(" -> "))
+    assert fitted < start
+    assert "gradient norm on the decoder's offset rows" in out and "rgb_ssim" in out and "anchor" in out
