@@ -372,8 +372,9 @@ def evaluate_batches(model, batches, pose_from: str = "head", medoids: dict | No
     None where the split has no other (`other_instances`); with it `chamfer_l1_other` is reported (NaN for None).
     medoids: {category id: (2048, 3)} shape reference (e.g. canonical_medoid_surfaces()); without it no Chamfer
     is reported. The seen and hidden parts of each surface (`chamfer_visible`, `chamfer_hidden`, and the medoid's)
-    are defined by metrics.seen_points from the batch's NOCS targets of the points on the object. field_metrics: render the field from the supervision views for FIELD_KEYS (models with a
-    field: one render per supervision view and sample; False skips it). refine: test-time refinement steps (or a
+    are defined by metrics.seen_points from the batch's NOCS targets of the points on the object. field_metrics:
+    render the field from the supervision views for FIELD_KEYS (models with a field: one render per supervision view
+    and sample; False skips it). refine: test-time refinement steps (or a
     refine.RefineConfig), see predict_batch.
     Returns {"overall", "per_category", "per_sample"} (per_sample: numpy arrays, one entry per sample), and with
     refinement "refine_s", the seconds spent refining (batched).

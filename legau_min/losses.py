@@ -508,7 +508,9 @@ class LossWeights:
     belong (the centroid of the surface in each cell). Without it the anchor does not move: in the shipped
     checkpoint the SSIM term's gradient on the decoder's offset rows is 2.8 times the anchor's, and the learned
     offsets (anchor L1 0.0332 on val) are barely better than none (0.0341) and far from the category's own
-    template (0.0251; `python -m legau_min bench-field`, data_samples/results/field.md).
+    template (0.0251; `python -m legau_min bench-field`, data_samples/results/field.md). Off: screened with the
+    observed planes (variants.ObservedPlanes) on val at 5,000 steps, the pair moved the anchor and the Chamfer-L1
+    (-6 %) but cost 0.05 of silhouette IoU (field.md).
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
