@@ -403,7 +403,7 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         if split:  # the splatted samples again, behind the rendering factor
             out = replace(out, **_redecode(model, out, S, w.render_to_trunk))
         if w.means_from_shape:  # the means learn from the 3D terms alone (LossWeights.means_from_shape)
-            out, decoded = replace(out, means=out.means.detach()), replace(decoded, means=decoded.means.detach())
+            out = replace(out, means=out.means.detach())
         rows = torch.arange(S, device=b.sup_rgb.device)
         v = torch.as_tensor(views, device=rows.device)
         h, w_ = b.sup_rgb.shape[-2:]
