@@ -782,10 +782,21 @@ __all__ = ["FIELD_KEYS", "METRIC_KEYS", "TABLE_KEYS", "canonical_medoid_surfaces
            "medoid_surfaces", "predict_batch", "silhouette_iou", "summarise", "write_results"]  # fmt: skip
 
 
+def write_record(checkpoint, key: str, record: dict) -> None:
+    """Store a tuner's `record` (JSON-able: it is round-tripped through JSON, so the file holds plain types) under
+    `key` in the checkpoint file, rewritten atomically (what `--refine auto` and `--pose-from auto` read back)."""
+    from .checkpoints import read_checkpoint
+
+    blob = read_checkpoint(checkpoint)
+    blob[key] = json.loads(json.dumps(record))
+    with atomic_write(checkpoint) as f:
+        torch.save(blob, f)
+
+
 def tune_refine_main(argv=None) -> int:
     """`python -m legau_min tune-refine`: score refinement settings on the val split and (--write) record the best
     in the checkpoint, for `--refine auto`."""
-    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint, read_checkpoint
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
     from .data import LegauDataset
     from .refine import KINDS, NO_FIELD, RECORD_KEY, RefineConfig, choose
 
@@ -839,10 +850,7 @@ def tune_refine_main(argv=None) -> int:
     if a.write:
         record = {"config": results[best]["config"] or asdict(RefineConfig(steps=0)), "chosen": best, "rule": rule,
                   "chosen_on": f"{a.split} split of {a.data} ({len(ds)} samples)", "candidates": results}  # fmt: skip
-        blob = read_checkpoint(a.checkpoint)
-        blob[RECORD_KEY] = json.loads(json.dumps(record))
-        with atomic_write(a.checkpoint) as f:
-            torch.save(blob, f)
+        write_record(a.checkpoint, RECORD_KEY, record)
         print(f"wrote the recommendation into {a.checkpoint}: `--refine auto` = {best}")
     return 0
 
@@ -850,7 +858,7 @@ def tune_refine_main(argv=None) -> int:
 def tune_pose_main(argv=None) -> int:
     """`python -m legau_min tune-pose`: score every estimator the checkpoint supports on the val split and (--write)
     record the chosen one in the checkpoint, for `--pose-from auto`."""
-    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint, read_checkpoint
+    from .checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
     from .data import LegauDataset
     from .estimators import NEEDS_CONFIDENCE, POSE_FROM, RECORD_KEY, RULE, choose
 
@@ -899,9 +907,6 @@ def tune_pose_main(argv=None) -> int:
         with atomic_write(a.json, "w") as f:
             f.write(json.dumps(record, indent=1) + "\n")
     if a.write:
-        blob = read_checkpoint(a.checkpoint)
-        blob[RECORD_KEY] = json.loads(json.dumps(record))
-        with atomic_write(a.checkpoint) as f:
-            torch.save(blob, f)
+        write_record(a.checkpoint, RECORD_KEY, record)
         print(f"wrote the choice into {a.checkpoint}: `--pose-from auto` = {best}")
     return 0
