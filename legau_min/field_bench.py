@@ -16,7 +16,6 @@ Two measurements that need no training:
 
 from __future__ import annotations
 
-import math
 import time
 
 import numpy as np
@@ -29,18 +28,20 @@ from .losses import surface_cells
 from .metrics import chamfer_l1
 
 
+def grid_centres(grid: tuple) -> torch.Tensor:
+    """(K, 3) float64 centres of the cells of `grid` (gx, gy, gz) in the canonical cube, x slowest, z fastest: the
+    order of `losses.surface_cells` and of the decoder's Gaussians (model.GaussianDecoder.centres)."""
+    axes = [(torch.arange(n, dtype=torch.float64) + 0.5) / n - 0.5 for n in grid]
+    return torch.stack(torch.meshgrid(*axes, indexing="ij"), -1).view(-1, 3)
+
+
 def floor_points(surface: np.ndarray, grid: tuple, at: str) -> np.ndarray:
     """(k, 3) the perfect field of one surface (P, 3) on `grid`: one point per cell the surface passes through,
     at the cell's centre (at="centre") or at the centroid of the surface points inside it (at="centroid")."""
     if at not in ("centre", "centroid"):
         raise ValueError(f"floor_points: at must be 'centre' or 'centroid', got {at!r}")
     occupied, centroid = surface_cells(torch.as_tensor(surface, dtype=torch.float64)[None], grid)
-    if at == "centroid":
-        return centroid[0][occupied[0]].numpy()
-    g = torch.tensor(grid, dtype=torch.float64)
-    k = occupied[0].nonzero()[:, 0]
-    ijk = torch.stack([k // (grid[1] * grid[2]), (k // grid[2]) % grid[1], k % grid[2]], -1)
-    return ((ijk + 0.5) / g - 0.5).numpy()
+    return (centroid[0] if at == "centroid" else grid_centres(grid))[occupied[0]].numpy()
 
 
 def grid_floors(instances: dict, grid: tuple = (16, 16, 16)) -> dict:
@@ -86,13 +87,11 @@ def template_offsets(train_instances: dict, grid: tuple) -> dict[int, tuple[torc
     """{category id: (offset (K, 3), count (K,))}: each cell's mean (centroid - centre) over the training instances
     whose surface passes through it, and how many do; the category's template of sub-cell positions."""
     cats, surf = np.asarray(train_instances["category_id"]), train_instances["surface"]
-    K = math.prod(grid)
-    out = {}
+    centres, out = grid_centres(grid), {}
     for c in np.unique(cats):
-        total, count = torch.zeros(K, 3, dtype=torch.float64), torch.zeros(K, dtype=torch.float64)
+        total, count = torch.zeros_like(centres), torch.zeros(len(centres), dtype=torch.float64)
         for i in np.flatnonzero(cats == c):
             occ, cen = surface_cells(torch.as_tensor(np.asarray(surf[i]), dtype=torch.float64)[None], grid)
-            centres = surface_cells(torch.zeros(1, 1, 3, dtype=torch.float64) + 9, grid)[1][0]  # every cell empty
             total += torch.where(occ[0, :, None], cen[0] - centres, 0)
             count += occ[0]
         out[int(c)] = (total / count.clamp_min(1)[:, None], count)

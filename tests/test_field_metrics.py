@@ -190,3 +190,11 @@ def test_bench_field_prints_the_floors_and_the_anchor_diagnosis(capsys):
     start, fitted = (float(v) for v in line.split("fitted to it: ")[1].split(" (")[0].split(" -> "))
     assert fitted < start
     assert "gradient norm on the decoder's offset rows" in out and "rgb_ssim" in out and "anchor" in out
+
+
+def test_grid_centres_are_the_decoders():
+    from legau_min.field_bench import grid_centres
+    from legau_min.model import Config, GaussianDecoder
+
+    cfg = Config.tiny(gaussian_grid=(4, 6, 8))
+    assert torch.allclose(grid_centres(cfg.gaussian_grid).float(), GaussianDecoder(cfg).centres, atol=1e-7)
