@@ -18,6 +18,29 @@ import torch
 from .errors import BadInput
 
 DEVICES = ("auto", "cpu", "cuda")
+THREAD_CAP = 4
+"""The most torch threads a command takes by default. Measured on 2 cores (data_samples/results/step_cost.md): a
+training step is 1.2-1.5 times faster on 2 threads than on 1. Beyond 2 it is not measured; the model's matrices
+are small (4,096 x 64 at batch 16), so 4 is a cautious cap, not a measured optimum."""
+
+
+def default_threads() -> int:
+    """The torch threads train, eval and predict use when --threads is not given: the cores this process may run on
+    (os.sched_getaffinity, which a container or `taskset` limits; os.cpu_count where that is missing), at most
+    THREAD_CAP. Studies that run several trainings side by side pass --threads 1 (ablate does): two processes
+    with two threads each on two cores ran 5-16 times slower than with one."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # macOS, Windows
+        cores = os.cpu_count() or 1
+    return max(1, min(cores, THREAD_CAP))
+
+
+def add_threads_arg(ap) -> None:
+    """The `--threads` option of train, eval and predict: default_threads() when not given."""
+    ap.add_argument("--threads", type=int, default=None,
+                    help=f"torch threads (default: this machine's cores, at most {THREAD_CAP}: {default_threads()} "
+                         "here; use 1 for runs side by side)")  # fmt: skip
 
 
 def cuda_available() -> bool:

@@ -42,7 +42,15 @@ import numpy as np
 import torch
 
 from .categories import CATEGORY_NAMES
-from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
+from .devices import (
+    add_device_arg,
+    add_threads_arg,
+    batch_to,
+    default_threads,
+    module_device,
+    outputs_to_cpu,
+    resolve_device,
+)
 from .errors import ArgumentParser, BadInput, check_int
 from .files import atomic_write
 from .metrics import METRIC_KEYS, chamfer_l1, chamfer_parts, metrics_from_errors, pose_errors, seen_points
@@ -663,7 +671,7 @@ def main(argv=None) -> int:
     ap.add_argument("--max-samples", type=int, default=None,
                     help="score only this many (>= 1, evenly spaced) samples (default: all)")  # fmt: skip
     ap.add_argument("--batch-size", type=int, default=32, help="samples per forward pass (default %(default)s)")
-    ap.add_argument("--threads", type=int, default=1, help="torch threads (default %(default)s)")
+    add_threads_arg(ap)
     add_device_arg(ap)
     ap.add_argument("--seed", type=int, default=0, help="RANSAC seed (nocs) and mesh poses (--meshes)")
     ap.add_argument(
@@ -697,6 +705,7 @@ def main(argv=None) -> int:
         check_writable_file(a.json, "--json")
     check_int(a.max_samples, "--max-samples", 1)
     check_int(a.batch_size, "--batch-size", 1)
+    a.threads = default_threads() if a.threads is None else a.threads
     check_int(a.threads, "--threads", 1)
     check_int(a.samples, "--samples", 1)
     torch.set_num_threads(a.threads)

@@ -30,8 +30,16 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from .devices import add_device_arg, batch_to, module_device, outputs_to_cpu, resolve_device
-from .errors import ArgumentParser, BadInput, MissingFile, warn
+from .devices import (
+    add_device_arg,
+    add_threads_arg,
+    batch_to,
+    default_threads,
+    module_device,
+    outputs_to_cpu,
+    resolve_device,
+)
+from .errors import ArgumentParser, BadInput, MissingFile, check_int, warn
 from .files import atomic_write
 from .refine import refine_arg
 
@@ -763,6 +771,7 @@ def main(argv=None) -> int:
     ap.add_argument("--json", default=None, help="also write the prediction record (R, t, size, ...) to this file")
     ap.add_argument("--out", default="legau_predict", help="output folder (default ./legau_predict)")
     ap.add_argument("--ply", action="store_true", help="also write the Gaussians as a 3DGS .ply (features as feat_*)")
+    add_threads_arg(ap)
     add_device_arg(ap)
     a = ap.parse_args(argv)
     from .files import check_writable_dir, check_writable_file
@@ -774,7 +783,9 @@ def main(argv=None) -> int:
         from .estimators import check_pose_from
 
         check_pose_from(a.pose_from)  # a typo is answered before the checkpoint is read
-    torch.set_num_threads(1)
+    a.threads = default_threads() if a.threads is None else a.threads
+    check_int(a.threads, "--threads", 1)
+    torch.set_num_threads(a.threads)
     device = resolve_device(a.device)
     # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it
     # after checking the inputs, so a wrong input is reported before a slow load

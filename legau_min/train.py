@@ -65,7 +65,7 @@ from .checkpoints import (  # noqa: F401 (re-exported: train.load_checkpoint and
     save_checkpoint,
 )
 from .data import SAMPLES_DIR, LegauDataset
-from .devices import add_device_arg, module_device
+from .devices import add_device_arg, add_threads_arg, default_threads, module_device
 from .errors import ArgumentParser, BadFile, BadInput, check_int
 from .files import atomic_write, check_writable_dir, check_writable_file
 from .losses import (
@@ -120,7 +120,7 @@ class TrainConfig:
     grad_clip: float = 1.0  # clip the gradient norm to this (0 = off)
     clip_per_branch: bool = True  # clip the Gaussian decoder's and the rest's gradients separately (False: globally)
     seed: int = 0  # model initialisation and every per-step random choice
-    threads: int = 1  # torch intra-op threads (on a loaded 2-core machine 1 is often faster than 2)
+    threads: int = field(default_factory=default_threads)  # torch threads: the cores, capped (devices.THREAD_CAP)
     render_objects: int = 4  # samples of each batch whose Gaussians are splatted (0 = no rendered losses)
     render_views: int = 2  # supervision views rendered per splatted sample
     field_samples: int = 8  # samples of each batch whose Gaussians are decoded (3D terms; the splatted ones among them)
@@ -618,7 +618,7 @@ def _add_train_args(ap, d: TrainConfig, bench: bool = False):
     ap.add_argument("--warmup", type=int, default=d.warmup, help="warm-up steps (default %(default)s)")
     ap.add_argument("--seed", type=int, default=d.seed,
                     help="seed of the initialisation and of every step's choices (default %(default)s)")  # fmt: skip
-    ap.add_argument("--threads", type=int, default=d.threads, help="torch threads (default %(default)s)")
+    add_threads_arg(ap)
     ap.add_argument("--render-objects", type=int, default=d.render_objects,
                     help="samples per batch splatted for the rendered losses (default %(default)s)")  # fmt: skip
     ap.add_argument("--render-views", type=int, default=d.render_views,
@@ -645,6 +645,8 @@ def _json_arg(text: str, flag: str, what: str) -> dict:
 
 
 def _tc_from_args(a, **kw) -> TrainConfig:
+    if a.threads is None:
+        a.threads = default_threads()
     for option, least in (("steps", 1), ("batch_size", 1), ("warmup", 0), ("threads", 1), ("render_objects", 0),
                           ("render_views", 1), ("field_samples", 0)):  # fmt: skip
         check_int(getattr(a, option), "--" + option.replace("_", "-"), least)
@@ -847,6 +849,9 @@ def bench_main(argv=None) -> int:
     ap.add_argument("--clip-effect", action="store_true",
                     help="compare --repeats AdamW steps clipped, unclipped and with a steady factor (train.clip_effect)")  # fmt: skip
     ap.add_argument("--checkpoint", default=None, help="start from this model's weights (e.g. the shipped one)")
+    ap.add_argument("--compare", default=None, metavar="CHECKPOINT",
+                    help="also time this checkpoint's steps, alternating with --checkpoint's step by step, and print "
+                         "the ratio of the medians (both under the same load)")  # fmt: skip
     a = ap.parse_args(argv)
     from .devices import describe, peak_memory_bytes, reset_peak_memory, resolve_device, timer
     from .encoder import load_feature_pca, load_image_encoder
@@ -889,6 +894,19 @@ def bench_main(argv=None) -> int:
                 f"cosine {x['cosine']:.3f}"
             )
         print(f"  length of the clipped run's weight change / the unclipped one's: {r['length']:.3f}")
+        return 0
+    if a.compare:
+        other = load_checkpoint(a.compare)[0].train().to(device)
+        pairs = [(model, opt, []), (other, make_optimizer(other, tc), [])]
+        for i in range(a.repeats + 2):  # A, B, A, B, ...: a change of load hits both alike
+            for m, o, times in pairs:
+                t0 = timer(device)
+                train_step(m, o, data, i, tc)
+                if i >= 2:
+                    times.append(timer(device) - t0)
+        (ta, tb) = (float(np.median(p[2])) for p in pairs)
+        print(f"{a.checkpoint or 'fresh'}: median {1e3 * ta:.1f} ms; {a.compare}: median {1e3 * tb:.1f} ms; ratio {ta / tb:.2f} "
+              f"(steps alternating, {a.repeats} each)")  # fmt: skip
         return 0
     totals, phases = [], []
     for i in range(a.repeats + 2):

@@ -7,6 +7,16 @@ from legau_min.encoder import load_image_encoder
 from legau_min.model import LEGAU, Config
 
 
+@pytest.fixture(autouse=True)
+def one_thread():
+    """Every test starts on one torch thread: train, eval and predict take the machine's cores when --threads is
+    not given (devices.default_threads), and a command run in-process would otherwise change it for the tests
+    after it, whose exact comparisons were written at one thread."""
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(1)
+
+
 @pytest.fixture(scope="module")
 def model():
     """An untrained `tiny` LEGAU (seed 0) with the shipped frozen encoder, in eval mode: enough to exercise the

@@ -60,6 +60,36 @@ def test_gsplat_backend_without_cuda_is_a_clear_error(capsys, no_cuda, tmp_path)
     assert code == 2 and err.startswith("error: --splat-backend gsplat needs CUDA"), err
 
 
+def test_default_threads_are_the_usable_cores_capped(monkeypatch):
+    for cores, want in ((1, 1), (2, 2), (3, 3), (devices.THREAD_CAP + 4, devices.THREAD_CAP)):
+        monkeypatch.setattr(devices.os, "sched_getaffinity", lambda pid, n=cores: set(range(n)), raising=False)
+        assert devices.default_threads() == want
+    monkeypatch.delattr(devices.os, "sched_getaffinity", raising=False)  # macOS and Windows have none
+    monkeypatch.setattr(devices.os, "cpu_count", lambda: 2)
+    assert devices.default_threads() == 2
+    monkeypatch.setattr(devices.os, "cpu_count", lambda: None)  # unknown: one
+    assert devices.default_threads() == 1
+
+
+def test_train_eval_and_predict_take_the_default_threads_unless_told(capsys, tmp_path, tiny_ckpt, monkeypatch):
+    from legau_min.errors import ArgumentParser
+    from legau_min.train import _add_train_args, _tc_from_args
+
+    monkeypatch.setattr(devices.os, "sched_getaffinity", lambda pid: {0, 1, 2}, raising=False)
+    ap = ArgumentParser()
+    _add_train_args(ap, TrainConfig())
+    assert _tc_from_args(ap.parse_args([]), out=str(tmp_path / "r")).threads == 3
+    assert _tc_from_args(ap.parse_args(["--threads", "1"]), out=str(tmp_path / "r")).threads == 1
+    assert TrainConfig().threads == 3
+    code, err, _ = run(capsys, "predict", "--checkpoint", str(tiny_ckpt), "--out", str(tmp_path / "p"))
+    assert code == 0 and torch.get_num_threads() == 3, err
+    torch.set_num_threads(1)
+    code, err, _ = run(capsys, "eval", "--checkpoint", str(tiny_ckpt), "--max-samples", "2", "--no-field-metrics")
+    assert code == 0 and torch.get_num_threads() == 3, err
+    code, err, _ = run(capsys, "eval", "--checkpoint", str(tiny_ckpt), "--max-samples", "2", "--threads", "0")
+    assert code == 2 and "--threads" in err, err
+
+
 def test_torch_backend_on_cpu_is_splat_rasterize():
     scene = bench_scene(64, 24, 20, 3)
     a, b = splat_gsplat.rasterizer("torch")(*scene, 24, 20), rasterize(*scene, 24, 20)

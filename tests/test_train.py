@@ -496,3 +496,22 @@ def test_means_from_shape_stops_the_rendered_gradient_to_the_means_only(tmp_path
         assert out_rows[True, k][1] == pytest.approx(out_rows[False, k][1], rel=1e-5)  # opacity: as before
     assert out_rows[True, "anchor"][0] == pytest.approx(out_rows[False, "anchor"][0], rel=1e-6)
     assert out_rows[True, "anchor"][0] > 0
+
+
+def test_bench_train_compare_times_both_checkpoints_alternately(capsys, tiny_ckpt, monkeypatch):
+    """bench-train --compare: both checkpoints' steps, alternating, each timed --repeats times after 2 warm-ups,
+    and the ratio of the medians is the ratio of the printed medians."""
+    from legau_min import train as tr
+
+    calls = []
+    real = tr.train_step
+    monkeypatch.setattr(tr, "train_step", lambda m, *a, **k: (calls.append(id(m)), real(m, *a, **k))[1])
+    assert tr.bench_main(["--config", "tiny", "--checkpoint", str(tiny_ckpt), "--compare", str(tiny_ckpt),
+                          "--repeats", "2", "--threads", "1"]) == 0  # fmt: skip
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    a, b = sorted(set(calls), key=calls.index)
+    assert calls == [a, b] * 4  # alternating, 2 warm-up + 2 timed steps each
+    import re
+
+    ta, tb = (float(x) for x in re.findall(r"median ([0-9.]+) ms", line))
+    assert float(re.search(r"ratio ([0-9.]+)", line).group(1)) == pytest.approx(ta / tb, abs=0.006)
