@@ -47,6 +47,11 @@ COMMANDS = {
         "main",
         "the model on frames with corrupted masks and depth, sensor filter on and off",
     ),
+    "schedule-length": (
+        "legau_min.schedule_study",
+        "main",
+        "the length study: runs of the shipped recipe at several lengths, summarised, the length chosen",
+    ),
     "bench-field": (
         "legau_min.field_bench",
         "main",
