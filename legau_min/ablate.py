@@ -14,6 +14,10 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
     text_cross1   the paper's text conditioning: cross-attention to the one prompt token
     no_render     the field's tokens kept, no rendered and no 3D losses (render_objects=0, field_samples=0): the
                   decoder never trains
+    tokens_only   the same as no_render, under the name of the verdict's control: the plane tokens in the
+                  attention, no decoder run, no field losses (full - tokens_only: what the field's losses add;
+                  tokens_only - no_field: what 192 more learned tokens add)
+    coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
     observed, observed_anchored, anchored
                   the field of this object (data_samples/results/field.md): the observed points in the planes
                   (observed_planes, a variant), the means learning from the 3D terms alone (means_from_shape), both
@@ -75,6 +79,17 @@ ARMS = {
     "no_text": Arm("no text embedding (mean size only)", model={"use_text": False}),
     "text_cross1": Arm("the paper's cross-attention to one text token", model={"text_mode": "cross1"}),
     "no_render": Arm("field tokens kept, no field losses", train={"render_objects": 0, "field_samples": 0}),
+    # the verdict's controls (issue: trained until it stops improving): no_field removes the plane tokens and the
+    # field's losses at once; tokens_only keeps the tokens in the attention without either (the decoder is built
+    # but never run: no_render under the name the verdict uses), coupled lets the field's gradient into the trunk
+    "tokens_only": Arm(
+        "the plane tokens in the attention, no decoder, no field losses",
+        train={"render_objects": 0, "field_samples": 0},
+    ),  # fmt: skip
+    "coupled": Arm(
+        "both trunk factors 0.1 (the field's gradient 10x stronger in the trunk)",
+        weights={"render_to_trunk": 0.1, "shape_to_trunk": 0.1},
+    ),  # fmt: skip
     # couplings of the field to pose (issue: does the field help pose?); the three model switches build the
     # rejected variants of variants.py (train builds every arm's model with variants.build_model)
     "geometry_to_trunk": Arm(

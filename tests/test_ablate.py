@@ -104,6 +104,27 @@ def test_arm_names():
         arm_spec("no_field_refine10")
 
 
+def test_tokens_only_trains_the_plane_tokens_but_never_the_decoder_and_coupled_sets_both_factors(tiny_data):
+    """The verdict's controls: tokens_only's step runs the plane tokens through the attention (their learned planes
+    get a gradient) without decoding a Gaussian or scoring a field term; coupled's loss weights carry 0.1 twice."""
+    from legau_min.encoder import load_feature_pca, load_image_encoder
+    from legau_min.losses import LossWeights
+    from legau_min.train import TrainConfig, TrainData, build_model, make_optimizer, train_step
+
+    spec = arm_spec("tokens_only")
+    assert spec["train"] == arm_spec("no_render")["train"] and spec["model"] == {}
+    tc = TrainConfig(config="tiny", data=str(tiny_data), steps=1, batch_size=2, **spec["train"])
+    enc, pca = load_image_encoder(), load_feature_pca()
+    torch.manual_seed(0)
+    model = build_model(tc.model_config(feature_dim=pca.out_dim), image_encoder=enc).train()
+    res = train_step(model, make_optimizer(model, tc), TrainData(tiny_data, "train", enc, pca, cache=False), 0, tc)
+    assert not {"occupancy", "anchor", "rgb_l1", "mask", "depth", "feature"} & set(res)
+    assert all(p.grad is None for p in model.gaussians.parameters())  # the decoder never ran
+    assert model.field.planes.grad is not None and model.field.planes.grad.abs().sum() > 0
+    w = LossWeights(**arm_spec("coupled")["weights"])
+    assert (w.render_to_trunk, w.shape_to_trunk) == (0.1, 0.1)
+
+
 @pytest.fixture(scope="module")
 def tiny_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("abl") / "d"
