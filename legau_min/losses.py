@@ -511,6 +511,9 @@ class LossWeights:
     template (0.0251; `python -m legau_min bench-field`, data_samples/results/field.md). Off: screened with the
     observed planes (variants.ObservedPlanes) on val at 5,000 steps, the pair moved the anchor and the Chamfer-L1
     (-6 %) but cost 0.05 of silhouette IoU (field.md).
+    `means_without_colour` stops only the colour terms' gradient to the means (RGB L1, SSIM, feature): the depth and
+    silhouette terms come from a second splat, without colours, whose means keep their gradient. It tests whether
+    the silhouette paid for `means_from_shape` because the mask term lost its hold on the means.
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
@@ -532,6 +535,7 @@ class LossWeights:
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
     feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)
     means_from_shape: bool = False  # the Gaussians' means learn from the 3D terms alone (no rendered gradient)
+    means_without_colour: bool = False  # the colour terms (rgb, SSIM, feature) do not move the means (a second splat)
 
     def __post_init__(self):
         if self.rotation_form not in ROTATION_FORMS:
@@ -539,6 +543,9 @@ class LossWeights:
         ok = isinstance(self.pose_length, (int, float)) and not isinstance(self.pose_length, bool)
         if self.pose_length is not None and not (ok and self.pose_length > 0):
             raise ValueError(f"LossWeights.pose_length is a length in metres (> 0) or None, got {self.pose_length!r}")
+        if self.means_from_shape and self.means_without_colour:
+            raise ValueError("LossWeights: means_from_shape already stops every rendered term at the means; "
+                             "means_without_colour stops the colour terms only: set one of them")  # fmt: skip
 
     @classmethod
     def paper(cls, **kw) -> LossWeights:

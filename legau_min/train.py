@@ -402,7 +402,8 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
         decoded = out  # its Gaussians reach the trunk at `scale`
         if split:  # the splatted samples again, behind the rendering factor
             out = replace(out, **_redecode(model, out, S, w.render_to_trunk))
-        if w.means_from_shape:  # the means learn from the 3D terms alone (LossWeights.means_from_shape)
+        live = out  # the Gaussians whose means keep the rendered gradient
+        if w.means_from_shape or w.means_without_colour:  # the colour render stops at the means (LossWeights)
             out = replace(out, means=out.means.detach())
         rows = torch.arange(S, device=b.sup_rgb.device)
         v = torch.as_tensor(views, device=rows.device)
@@ -412,8 +413,11 @@ def loss_terms(model: LEGAU, b, feats, targets, views, tc: TrainConfig, timings:
                              backend=tc.splat_backend)  # fmt: skip
         g = w.render_to_trunk if w.geometry_to_trunk is None else w.geometry_to_trunk
         rg = r  # the render whose depth and silhouette are scored
-        if g != w.render_to_trunk:  # depth and silhouette from a render of their own, behind their own factor
-            geo = decoded if g == scale else replace(out, **_redecode(model, out, S, g))
+        if g != w.render_to_trunk or w.means_without_colour:  # depth and silhouette from a render of their own
+            if g == w.render_to_trunk:  # the same factor: the splatted Gaussians, their means' gradient kept
+                geo = live
+            else:  # behind the geometry's own factor
+                geo = decoded if g == scale else replace(out, **_redecode(model, out, S, g))
             geo = replace(geo, means=geo.means.detach()) if w.means_from_shape else geo
             rg = render_gaussians(replace(geo, features=None), rows, vm, Ks, w_, h, backend=tc.splat_backend)
         mask = b.sup_mask[rows[:, None], v]

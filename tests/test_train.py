@@ -498,6 +498,33 @@ def test_means_from_shape_stops_the_rendered_gradient_to_the_means_only(tmp_path
     assert out_rows[True, "anchor"][0] > 0
 
 
+def test_means_without_colour_stops_only_the_colour_terms_at_the_means(tmp_path, enc, data):
+    """LossWeights.means_without_colour: the colour terms' gradient on the decoder's offset rows is zero, while the
+    depth and silhouette terms give the offset rows and the opacity row the gradient they have in the plain recipe
+    (their second splat renders the same Gaussians); the colour terms still reach the opacity row as before."""
+    rows = {}
+    for on in (False, True):
+        tc = tiny_tc(tmp_path, weights=LossWeights(means_without_colour=on))
+        torch.manual_seed(0)
+        model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+        torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)  # past initialisation: every row carries a gradient
+        idx, views = step_choices(0, tc, len(data), 8)
+        b, feats, targets = data.batch(idx)
+        terms = loss_terms(model, b, feats, targets, views, tc)
+        w = model.gaussians.out.weight
+        for k in ("anchor", "rgb_l1", "rgb_ssim", "feature", "depth", "mask"):
+            (g,) = torch.autograd.grad(terms[k], [w], retain_graph=True)
+            rows[on, k] = (float(g[:3].norm()), float(g[10].norm()))  # offset rows, opacity row
+    for k in ("rgb_l1", "rgb_ssim", "feature"):
+        assert rows[False, k][0] > 0 and rows[True, k][0] == 0.0
+        assert rows[True, k][1] == pytest.approx(rows[False, k][1], rel=1e-5)
+    for k in ("depth", "mask", "anchor"):
+        assert rows[True, k][0] > 0
+        assert rows[True, k] == pytest.approx(rows[False, k], rel=1e-5)
+    with pytest.raises(ValueError, match="set one of them"):
+        LossWeights(means_from_shape=True, means_without_colour=True)
+
+
 def test_bench_train_compare_times_both_checkpoints_alternately(capsys, tiny_ckpt, monkeypatch):
     """bench-train --compare: both checkpoints' steps, alternating, each timed --repeats times after 2 warm-ups,
     and the ratio of the medians is the ratio of the printed medians."""
