@@ -474,23 +474,29 @@ def test_bled_points_get_no_nocs_target_in_training(tmp_path, enc, data):
     assert torch.allclose(got, want) and not torch.allclose(got, plain)
 
 
+def _output_row_grads(tmp_path, enc, data, weights) -> dict:
+    """{term: (gradient norm on the decoder's three offset rows, on its opacity row)} of one tiny training batch
+    (seed 0, the decoder's last layer randomised so that every row carries a gradient), for every field term."""
+    tc = tiny_tc(tmp_path, weights=weights)
+    torch.manual_seed(0)
+    model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
+    torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)
+    idx, views = step_choices(0, tc, len(data), 8)
+    b, feats, targets = data.batch(idx)
+    terms = loss_terms(model, b, feats, targets, views, tc)
+    w = model.gaussians.out.weight
+    grads = {}
+    for k in ("anchor", "rgb_l1", "rgb_ssim", "feature", "depth", "mask"):
+        (g,) = torch.autograd.grad(terms[k], [w], retain_graph=True)
+        grads[k] = (float(g[:3].norm()), float(g[10].norm()))
+    return grads
+
+
 def test_means_from_shape_stops_the_rendered_gradient_to_the_means_only(tmp_path, enc, data):
     """LossWeights.means_from_shape: each rendered term's gradient on the decoder's offset rows (the only output rows
     that move the means) is zero, the anchor's is not, and the rendered terms still reach the opacity row."""
-    torch.manual_seed(0)
-    out_rows = {}
-    for on in (False, True):
-        tc = tiny_tc(tmp_path, weights=LossWeights(means_from_shape=on))
-        torch.manual_seed(0)
-        model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
-        torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)  # past initialisation: every row carries a gradient
-        idx, views = step_choices(0, tc, len(data), 8)
-        b, feats, targets = data.batch(idx)
-        terms = loss_terms(model, b, feats, targets, views, tc)
-        w = model.gaussians.out.weight
-        for k in ("anchor", "rgb_ssim", "depth", "mask"):
-            (g,) = torch.autograd.grad(terms[k], [w], retain_graph=True)
-            out_rows[on, k] = (float(g[:3].norm()), float(g[10].norm()))  # offset rows, opacity row
+    out_rows = {(on, k): v for on in (False, True)
+                for k, v in _output_row_grads(tmp_path, enc, data, LossWeights(means_from_shape=on)).items()}  # fmt: skip
     for k in ("rgb_ssim", "depth", "mask"):
         assert out_rows[False, k][0] > 0 and out_rows[True, k][0] == 0.0
         assert out_rows[True, k][1] == pytest.approx(out_rows[False, k][1], rel=1e-5)  # opacity: as before
@@ -502,19 +508,8 @@ def test_means_without_colour_stops_only_the_colour_terms_at_the_means(tmp_path,
     """LossWeights.means_without_colour: the colour terms' gradient on the decoder's offset rows is zero, while the
     depth and silhouette terms give the offset rows and the opacity row the gradient they have in the plain recipe
     (their second splat renders the same Gaussians); the colour terms still reach the opacity row as before."""
-    rows = {}
-    for on in (False, True):
-        tc = tiny_tc(tmp_path, weights=LossWeights(means_without_colour=on))
-        torch.manual_seed(0)
-        model = LEGAU(tc.model_config(feature_dim=enc[1].out_dim), image_encoder=enc[0]).train()
-        torch.nn.init.normal_(model.gaussians.out.weight, std=0.05)  # past initialisation: every row carries a gradient
-        idx, views = step_choices(0, tc, len(data), 8)
-        b, feats, targets = data.batch(idx)
-        terms = loss_terms(model, b, feats, targets, views, tc)
-        w = model.gaussians.out.weight
-        for k in ("anchor", "rgb_l1", "rgb_ssim", "feature", "depth", "mask"):
-            (g,) = torch.autograd.grad(terms[k], [w], retain_graph=True)
-            rows[on, k] = (float(g[:3].norm()), float(g[10].norm()))  # offset rows, opacity row
+    rows = {(on, k): v for on in (False, True)
+            for k, v in _output_row_grads(tmp_path, enc, data, LossWeights(means_without_colour=on)).items()}  # fmt: skip
     for k in ("rgb_l1", "rgb_ssim", "feature"):
         assert rows[False, k][0] > 0 and rows[True, k][0] == 0.0
         assert rows[True, k][1] == pytest.approx(rows[False, k][1], rel=1e-5)
