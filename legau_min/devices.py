@@ -28,12 +28,13 @@ def default_threads() -> int:
     """The torch threads train, eval and predict use when --threads is not given: the cores this process may run on
     (os.sched_getaffinity, which a container or `taskset` limits; os.cpu_count where that is missing), at most
     THREAD_CAP. Studies that run several trainings side by side pass --threads 1 (ablate does): two processes
-    with two threads each on two cores ran 5-16 times slower than with one."""
+    with two threads each on two cores ran 5-16 times slower than with one. Under torchrun the cores are shared
+    by the processes of this machine (LOCAL_WORLD_SIZE)."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # macOS, Windows
         cores = os.cpu_count() or 1
-    return max(1, min(cores, THREAD_CAP))
+    return max(1, min(cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))), THREAD_CAP))
 
 
 def add_threads_arg(ap) -> None:

@@ -64,6 +64,11 @@ def test_default_threads_are_the_usable_cores_capped(monkeypatch):
     for cores, want in ((1, 1), (2, 2), (3, 3), (devices.THREAD_CAP + 4, devices.THREAD_CAP)):
         monkeypatch.setattr(devices.os, "sched_getaffinity", lambda pid, n=cores: set(range(n)), raising=False)
         assert devices.default_threads() == want
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")  # torchrun, two processes on this machine: they share the cores
+    assert devices.default_threads() == min((devices.THREAD_CAP + 4) // 2, devices.THREAD_CAP)  # the cores / 2
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "16")
+    assert devices.default_threads() == 1
+    monkeypatch.delenv("LOCAL_WORLD_SIZE")
     monkeypatch.delattr(devices.os, "sched_getaffinity", raising=False)  # macOS and Windows have none
     monkeypatch.setattr(devices.os, "cpu_count", lambda: 2)
     assert devices.default_threads() == 2
