@@ -59,6 +59,7 @@ import numpy as np
 from .categories import CATEGORY_NAMES
 from .errors import ArgumentParser, BadInput, MissingFile, check_int
 from .files import atomic_write
+from .metrics import vus_scores
 
 # --------------------------------------------------------------------------------------------------
 # 1. Arms
@@ -137,7 +138,9 @@ MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 
 FRONTS = ("camera", "laptop", "mug (handle visible)")  # categories (and the mug group) whose front matters
 METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm")  # the pose metrics of the tables, eval's keys
 FIELD_METRICS = ("silhouette_iou", "psnr_masked", "psnr_flat_oracle", "chamfer_l1", "chamfer_l1_medoid")
-DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0), "IoU75": None}  # (degrees, centimetres) or IoU
+DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0), "IoU75": None, "VUS@5deg2cm": (5.0, 2.0, "vus")}
+"""The metrics of the differences: (degrees, centimetres) a success threshold, None IoU75, (a, b, "vus") a sample's
+share of the VUS@a deg b cm grid (metrics.vus_scores): it still has headroom where 10deg5cm is near 95 %."""
 GROUPS = FRONTS + ("occluded", "unoccluded")  # the breakdowns of the deltas; occluded: an occluder hides part
 RESAMPLES = 10_000
 MIN_INSTANCES = 5  # fewer test instances in a category: its interval is (nearly) degenerate; the tables warn
@@ -280,11 +283,15 @@ def run_job(job: dict) -> dict:
 
 
 def success(s: dict, metric: str) -> np.ndarray:
-    """Per-sample success of `metric` as eval counts it: rotation < a degrees and translation < b cm (strict), or
-    for IoU75 a 3D IoU > 0.75 (strict). s: one seed's sample arrays."""
-    if DELTA_METRICS[metric] is None:
+    """Per-sample success of `metric` as eval counts it: rotation < a degrees and translation < b cm (strict), for
+    IoU75 a 3D IoU > 0.75 (strict), or for a VUS its share of the grid (floats in [0, 1]; their mean is eval's VUS).
+    s: one seed's sample arrays."""
+    spec = DELTA_METRICS[metric]
+    if spec is None:
         return np.asarray(s["iou"]) > 0.75
-    deg, cm = DELTA_METRICS[metric]
+    if len(spec) == 3:
+        return vus_scores(s["rot_deg"], s["trans_cm"], spec[0], spec[1])
+    deg, cm = spec
     return (np.asarray(s["rot_deg"]) < deg) & (np.asarray(s["trans_cm"]) < cm)
 
 
@@ -317,7 +324,7 @@ def instance_rates(samples: list[dict], metric: str, group: str | None = None) -
         if sel is None:
             return {}
         for i, c, k in zip(np.asarray(s["instance"])[sel], np.asarray(s["category"])[sel], ok[sel], strict=True):
-            hits[int(i)] = hits.get(int(i), 0) + int(k)
+            hits[int(i)] = hits.get(int(i), 0.0) + float(k)
             counts[int(i)] = counts.get(int(i), 0) + 1
             cats[int(i)] = str(c)
     return {i: (cats[i], hits[i] / counts[i]) for i in hits}
@@ -521,8 +528,9 @@ def format_markdown(summary: dict) -> str:
               f"**p**, paired over test instances with the seeds pooled, and **s**, which also resamples the training "
               f"seeds ({c['resamples']:,} resamples each, seed {c['bootstrap_seed']}); **real** = both exclude 0 on "
               "the same side.", "",
-              "| arm | what it changes | 10deg5cm | 5deg2cm | IoU75 | camera 5deg2cm | laptop 5deg2cm | "
-              "mug (handle visible) 5deg2cm | occluded 5deg2cm | unoccluded 5deg2cm |", "|" + "---|" * 10]  # fmt: skip
+              "| arm | what it changes | " + " | ".join(DELTA_METRICS) + " | camera 5deg2cm | laptop 5deg2cm | "
+              "mug (handle visible) 5deg2cm | occluded 5deg2cm | unoccluded 5deg2cm |",
+              "|" + "---|" * (2 + len(DELTA_METRICS) + len(GROUPS))]  # fmt: skip
     for name, d in summary["deltas"].items():
         seeds = d.get("seeds", {})
         cells = [_delta(d[m], seeds.get(m)) for m in DELTA_METRICS]
@@ -558,8 +566,8 @@ def plot_summary(summary: dict, path) -> None:
 
     arms = list(summary["arms"])
     panels = [("overall", k) for k in METRICS] + [(g, "10deg5cm") for g in FRONTS]
-    fig = Figure(figsize=(16, 8.5), dpi=80, layout="constrained")
-    axes = fig.subplots(3, 3).ravel()
+    fig = Figure(figsize=(18, 8.5), dpi=80, layout="constrained")
+    axes = fig.subplots(3, 4).ravel()  # 7 panels of scores, then one of differences per DELTA_METRICS
     x = np.arange(len(arms))
     for ax, (where, k) in zip(axes, panels, strict=False):
         for j, name in enumerate(arms):
@@ -597,6 +605,8 @@ def plot_summary(summary: dict, path) -> None:
         ax.set_ylabel("points")
         if len(names):
             ax.legend(fontsize=7, loc="lower left")
+    for ax in axes[len(panels) + len(DELTA_METRICS) :]:
+        ax.set_visible(False)
     c = summary["config"]
     fig.suptitle(f"Ablation: {c['steps']} steps, batch {c['batch_size']}, {c.get('split', 'test')} split of {c['test_data']} "
                  "(dots: seeds; bars: their mean)")  # fmt: skip

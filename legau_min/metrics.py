@@ -335,6 +335,16 @@ def _midpoints(lo: float, hi: float, step: float) -> np.ndarray:
     return lo + (np.arange(k) + 0.5) * step
 
 
+def vus_scores(deg, cm, a: float, b: float) -> np.ndarray:
+    """Each sample's share of the VUS@a deg b cm grid it passes: the mean of [deg < x][cm < y] over the
+    VUS_GRID x VUS_GRID midpoints (x, y) of [0, a] x [0, b]; (n,) in [0, 1]. Their mean is VUS@a deg b cm.
+    [deg < x][cm < y] is a product, so its grid mean is the product of the two 1D fractions."""
+    deg, cm = np.asarray(deg, np.float64), np.asarray(cm, np.float64)
+    fx = np.mean(deg[:, None] < _midpoints(0, a, a / VUS_GRID)[None, :], axis=1)
+    fy = np.mean(cm[:, None] < _midpoints(0, b, b / VUS_GRID)[None, :], axis=1)
+    return fx * fy
+
+
 def _class_metrics(iou: np.ndarray, deg: np.ndarray, cm: np.ndarray) -> dict[str, float]:
     """The METRIC_KEYS of one class, from its samples' errors (n,)."""
     out: dict[str, float] = {}
@@ -346,10 +356,7 @@ def _class_metrics(iou: np.ndarray, deg: np.ndarray, cm: np.ndarray) -> dict[str
     for key, (a, b) in POSE_THRESHOLDS.items():
         out[key] = float(np.mean((deg < a) & (cm < b)))
     for key, (a, b) in POSE_THRESHOLDS.items():
-        # [deg < x][cm < y] is a product, so its grid mean is the product of the two 1D fractions per sample
-        fx = np.mean(deg[:, None] < _midpoints(0, a, a / VUS_GRID)[None, :], axis=1)
-        fy = np.mean(cm[:, None] < _midpoints(0, b, b / VUS_GRID)[None, :], axis=1)
-        out[f"VUS@{key}"] = float(np.mean(fx * fy))
+        out[f"VUS@{key}"] = float(np.mean(vus_scores(deg, cm, a, b)))
     return out
 
 

@@ -172,7 +172,10 @@ def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data
     assert lo <= mid <= hi and mid == pytest.approx(nof - full)  # equal samples per instance: the pooled difference
     d = s["deltas"]["no_field"]
     assert d["seeds"]["10deg5cm"][1] == pytest.approx(mid)  # the seed-resampling interval has the same centre
-    assert set(d["real"]) == {"10deg5cm", "5deg2cm", "IoU75"} and set(d["fronts"]) >= {"occluded", "unoccluded"}
+    assert set(d["real"]) == {"10deg5cm", "5deg2cm", "IoU75", "VUS@5deg2cm"} and set(d["fronts"]) >= {
+        "occluded",
+        "unoccluded",
+    }
     assert s["small_categories"]  # one can instance: too few for an interval, and the tables say so
     assert not any(d["real"].values())
     assert "Too few test instances" in (out / "ablation.md").read_text()
@@ -287,9 +290,19 @@ def test_compare_scores_two_recipes_from_a_bundle_as_eval_and_the_bootstrap_do(t
     bundle_samples({"seeds": {"a": [0, 1], "b": [0, 1]}}, Path(tmp_path), tmp_path / "s.npz")
     runs = {arm: [dict(np.load(tmp_path / arm / f"seed{k}" / "samples.npz")) for k in (0, 1)] for arm in "ab"}
     res = compare(runs["a"], runs["b"])
+    grid = np.meshgrid((np.arange(100) + 0.5) * 0.05, (np.arange(100) + 0.5) * 0.02, indexing="ij")  # VUS@5deg2cm
+
+    def score(x, metric):  # a sample's success, by hand; VUS: its share of the whole 100 x 100 grid
+        if metric == "IoU75":
+            return x["iou"] > 0.75
+        if metric == "VUS@5deg2cm":
+            return ((x["rot_deg"][:, None, None] < grid[0]) & (x["trans_cm"][:, None, None] < grid[1])).mean((1, 2))
+        return x["rot_deg"] < 5  # 1 or 30 degrees, 0.5 cm: 10deg5cm and 5deg2cm agree
+
+    assert set(res) == {"10deg5cm", "5deg2cm", "IoU75", "VUS@5deg2cm"}
     for metric, r in res.items():
-        hand = {arm: [np.mean([((x["rot_deg"] < 5) if metric != "IoU75" else (x["iou"] > 0.75))[cats == c].mean()
-                               for c in ("bowl", "mug", "can")]) for x in runs[arm]] for arm in "ab"}  # fmt: skip
+        hand = {arm: [np.mean([score(x, metric)[cats == c].mean() for c in ("bowl", "mug", "can")])
+                      for x in runs[arm]] for arm in "ab"}  # fmt: skip
         assert np.allclose(r["arm"], hand["a"]) and np.allclose(r["base"], hand["b"])
         assert r["p"][1] == pytest.approx(np.mean(hand["a"]) - np.mean(hand["b"]))
         assert r["p"][0] < r["p"][1] < r["p"][2] and r["s"][0] <= r["s"][1] <= r["s"][2]
