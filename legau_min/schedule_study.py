@@ -146,8 +146,8 @@ the commands of every run). Do not edit: run it again.*
 The shipped recipe, with the field (`full`) and without it (`no_field`), trained at several lengths, each with its
 own schedule (100 warm-up steps, cosine decay to 5 % of the peak rate at the last step), one seed (0), identical
 batches at equal steps, one thread per run. Scored by `eval` on the whole val split (576 samples of 48 held-out
-shapes; percentages); the training time is the run's own (`elapsed_s`, two runs side by side on 2 cores unless
-the run's row in the study's notes says otherwise). The figure (`schedule_length.png`) draws the runs' own
+shapes; percentages); the training time is the run's own (`elapsed_s`, the steps alone), which depends on what
+ran beside it: compare lengths by their steps, not by it. The figure (`schedule_length.png`) draws the runs' own
 validations during training (240 of the val samples every 500 steps).
 
 One seed per length: two seeds of one recipe differ by about 2 points of 5deg2cm, so a gain near the 1.5-point bar
