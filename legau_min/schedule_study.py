@@ -94,7 +94,9 @@ def read_run(folder: Path, arm: str, n: int) -> dict:
     val = {k: res["overall"][k] for k in VAL_KEYS}
     val.update({f"5deg2cm {c}": res["per_category"][c]["5deg2cm"] for c in FRONTS if c in res["per_category"]})
     val["n"] = res["overall"]["n"]
-    curve = [[e["step"], e["metrics"]["5deg2cm"]] for e in blob.get("train_log") or [] if e.get("kind") == "val"]
+    log_file = folder / "log.jsonl"  # a run folder's log; an exported (adopted) checkpoint carries its own
+    log = [json.loads(x) for x in log_file.read_text().splitlines() if x.strip()] if log_file.exists() else None
+    curve = [[e["step"], e["metrics"]["5deg2cm"]] for e in log or blob.get("train_log") or [] if e.get("kind") == "val"]
     recipe = {k: tc.get(k) for k in RECIPE_KEYS}
     return {"val": val, "curve": curve, "elapsed_s": blob.get("elapsed_s"), "checkpoint": str(ckpt),
             "recipe": recipe}  # fmt: skip
@@ -191,7 +193,6 @@ def plot(s: dict, path: Path) -> None:
             if curve:
                 x, y = zip(*curve)
                 ax.plot(x, [100 * v for v in y], style, color=colours[int(n)], label=f"{arm}, {int(n):,} steps")
-    ax.set_xscale("log")
     ax.set_xlabel("step")
     ax.set_ylabel("val 5deg2cm (%), 240 samples")
     ax.grid(alpha=0.3)

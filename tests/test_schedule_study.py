@@ -37,6 +37,9 @@ def _run(root, arm, n, model, step=None, steps=None, use_field_model=None, lr=1e
     save_checkpoint(path, model, step=step or n, tc=tc, train_log=log, elapsed_s=60.0 * n)
     if adopted:
         (folder / "checkpoint.txt").write_text(f"{path}\n")
+    else:  # a run folder: its log.jsonl holds the validations (train's last.pt may not)
+        (folder / "log.jsonl").write_text("".join(json.dumps(e) + "\n" for e in [{"kind": "train", "step": 1}, *log]))
+        save_checkpoint(path, model, step=step or n, tc=tc, elapsed_s=60.0 * n)
     cats = {c: {"5deg2cm": score} for c in ("camera", "laptop", "mug (handle visible)", "can")}
     overall = {k: score for k in ss.VAL_KEYS} | {"n": 576}
     res = {"overall": overall, "per_category": cats, "meta": {"step": step or n, "data": "576 samples of d/val"}}
@@ -56,7 +59,8 @@ def test_summary_reads_every_run_and_writes_the_files(tmp_path, model, capsys):
     assert set(s["runs"]) == {"full", "no_field"} and list(s["runs"]["full"]) == ["2", "4", "8"]
     assert s["runs"]["no_field"]["4"]["5deg2cm"] == 0.50 and s["runs"]["full"]["8"]["5deg2cm camera"] == 0.51
     assert s["chosen_per_arm"] == {"full": 4, "no_field": 4} and s["chosen"] == 4  # 4 -> 8 gains 1 point
-    assert s["curves"]["full"]["8"] == [[4, 0.255], [8, 0.51]]
+    assert s["curves"]["full"]["8"] == [[4, 0.255], [8, 0.51]]  # from the run's log.jsonl
+    assert s["curves"]["full"]["4"] == [[2, 0.25], [4, 0.5]]  # from the adopted checkpoint's train_log
     assert s["checkpoints"]["full"]["4"].endswith("adopted_full_4.pt")
     page = (tmp_path / "out" / "schedule_length.md").read_text()
     assert "| full | 2 | 40.0 | +10.0 |" in page and "**Chosen: 4 steps.**" in page
