@@ -37,6 +37,16 @@ def default_threads() -> int:
     return max(1, min(cores // max(1, int(os.environ.get("LOCAL_WORLD_SIZE", "1"))), THREAD_CAP))
 
 
+def use_threads(n: int | None) -> int:
+    """torch.set_num_threads(n), or default_threads() when n is None (the --threads option not given); returns it.
+    A count below 1 is a BadInput naming --threads."""
+    n = default_threads() if n is None else n
+    if isinstance(n, bool) or not isinstance(n, int) or n < 1:
+        raise BadInput(f"--threads must be an integer >= 1, got {n!r}")
+    torch.set_num_threads(n)
+    return n
+
+
 def add_threads_arg(ap) -> None:
     """The `--threads` option of train, eval and predict: default_threads() when not given."""
     ap.add_argument("--threads", type=int, default=None,

@@ -46,10 +46,10 @@ from .devices import (
     add_device_arg,
     add_threads_arg,
     batch_to,
-    default_threads,
     module_device,
     outputs_to_cpu,
     resolve_device,
+    use_threads,
 )
 from .errors import ArgumentParser, BadInput, check_int
 from .files import atomic_write
@@ -705,10 +705,8 @@ def main(argv=None) -> int:
         check_writable_file(a.json, "--json")
     check_int(a.max_samples, "--max-samples", 1)
     check_int(a.batch_size, "--batch-size", 1)
-    a.threads = default_threads() if a.threads is None else a.threads
-    check_int(a.threads, "--threads", 1)
     check_int(a.samples, "--samples", 1)
-    torch.set_num_threads(a.threads)
+    a.threads = use_threads(a.threads)
     device = resolve_device(a.device)
     ds = None
     if a.nocs_dir:

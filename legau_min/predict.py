@@ -34,12 +34,12 @@ from .devices import (
     add_device_arg,
     add_threads_arg,
     batch_to,
-    default_threads,
     module_device,
     outputs_to_cpu,
     resolve_device,
+    use_threads,
 )
-from .errors import ArgumentParser, BadInput, MissingFile, check_int, warn
+from .errors import ArgumentParser, BadInput, MissingFile, warn
 from .files import atomic_write
 from .refine import refine_arg
 
@@ -783,9 +783,7 @@ def main(argv=None) -> int:
         from .estimators import check_pose_from
 
         check_pose_from(a.pose_from)  # a typo is answered before the checkpoint is read
-    a.threads = default_threads() if a.threads is None else a.threads
-    check_int(a.threads, "--threads", 1)
-    torch.set_num_threads(a.threads)
+    a.threads = use_threads(a.threads)
     device = resolve_device(a.device)
     # on a GPU the model is read to the CPU (whatever device wrote it) and moved; on a CPU predict() reads it
     # after checking the inputs, so a wrong input is reported before a slow load
