@@ -180,14 +180,13 @@ def format_page(s: dict) -> str:
 
 def plot(s: dict, path: Path) -> None:
     """Every run's val 5deg2cm during training (240 val samples every 500 steps), on one figure."""
-    import matplotlib
+    from matplotlib import colormaps
+    from matplotlib.figure import Figure  # a bare Figure: no pyplot, no backend switch
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(6.4, 3.6), dpi=100)
+    fig = Figure(figsize=(6.4, 3.6), dpi=100)
+    ax = fig.subplots()
     lengths = sorted({int(n) for by_n in s["curves"].values() for n in by_n})
-    colours = {n: plt.cm.viridis(i / max(1, len(lengths) - 1)) for i, n in enumerate(lengths)}
+    colours = {n: colormaps["viridis"](i / max(1, len(lengths) - 1)) for i, n in enumerate(lengths)}
     for arm, style in (("full", "-"), ("no_field", "--")):
         for n, curve in s["curves"].get(arm, {}).items():
             if curve:
@@ -200,7 +199,6 @@ def plot(s: dict, path: Path) -> None:
     fig.tight_layout()
     with atomic_write(path) as f:
         fig.savefig(f, format="png")
-    plt.close(fig)
 
 
 def main(argv: list[str] | None = None) -> int:

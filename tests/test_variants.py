@@ -1,7 +1,8 @@
 """The rejected variants (variants.py) against what they computed inside model.py, and the builder.
 
-- Every variant trains as it did, bit for bit: three training steps of the plain model and of each variant give
-  the loss terms, the state_dict keys (in order), the initial weights and the trained weights recorded in
+- Every variant trains as it did: three training steps of the plain model and of each variant give the state_dict
+  keys (in order) and the initial weights bit for bit, and the loss terms and trained weights to float rounding
+  (the matrix kernels' last bits differ between CPUs), as recorded in
   variant_fingerprints.json by the model.py that had the variants inline (the first five arms before the
   couplings moved; the front-pose arms, pose_heads="three" and nocs_confidence, before they moved, with the
   study's LossWeights in the arm's own "weights", and nocs_confidence also with the file's default weights). The
@@ -131,8 +132,17 @@ def recorded():
     return stored, _recipe(stored), data
 
 
+ROUNDING = dict(rel=1e-5, abs=1e-7)
+"""How far a fingerprint's loss terms may drift from the recording: float rounding only (measured on a CPU other
+than the recording's: 7e-8 relative)."""
+TRAINED_ROUNDING = dict(rel=1e-4, abs=5e-5)
+"""The same for the trained weights' sums and sums of squares. Measured there: at most 7e-6 absolute; the keys'
+LayerNorm biases, whose gradient is zero but for rounding (softmax ignores a shift shared by every key), move by
+Adam's normalised noise and differ by up to 6 times their recorded value (about 1e-7)."""
+
+
 @pytest.mark.parametrize("arm", list(ARMS))
-def test_each_variant_trains_as_it_did_inside_model_py_bit_for_bit(arm, recorded):
+def test_each_variant_trains_as_it_did_inside_model_py(arm, recorded):
     stored, _, data = recorded
     want = stored["arms"][arm]
     cfg = _config(want["config"])
@@ -141,11 +151,15 @@ def test_each_variant_trains_as_it_did_inside_model_py_bit_for_bit(arm, recorded
     assert got["class"] is (LEGAU if arm == "plain" else CoupledLEGAU)
     assert got["keys"] == want["keys"]  # an old checkpoint's keys, in their order
     assert got["init"] == want["init"], [k for k, a, b in zip(want["keys"], got["init"], want["init"]) if a != b]
-    for s, (a, b) in enumerate(zip(got["steps"], want["steps"])):
-        assert a == b, (s, {k: (a.get(k), b.get(k)) for k in a.keys() | b.keys() if a.get(k) != b.get(k)})
-    bad = [k for k, a, b in zip(want["keys"], got["trained"], want["trained"]) if a != b]
+    # the training itself to float rounding: the matrix kernels' last bits differ between CPUs (AVX2, AVX-512), so
+    # on another machine than the recording's the losses of step 0 already differ by one unit in the last place;
+    # a moved line, a changed default or another draw order changes them by far more than ROUNDING
+    for s, (a, b) in enumerate(zip(got["steps"], want["steps"], strict=True)):
+        assert a.keys() == b.keys() and all(a[k] == pytest.approx(b[k], **ROUNDING) for k in a), (
+            s, {k: (a.get(k), b.get(k)) for k in a.keys() | b.keys() if a.get(k) != b.get(k)})  # fmt: skip
+    bad = [k for k, a, b in zip(want["keys"], got["trained"], want["trained"], strict=True)
+           if a != pytest.approx(b, **TRAINED_ROUNDING)]  # fmt: skip
     assert not bad, bad
-    assert got["trained_digest"] == want["trained_digest"]
 
 
 # --- the builder and the plain model ------------------------------------------------------------------
@@ -383,7 +397,7 @@ def _write():
     data_rel = "data_samples/legau_samples"
     data = TrainData(ROOT / data_rel, "train", enc, pca, cache=False)
     tc = TrainConfig(config="tiny", data=str(ROOT / data_rel), steps=3, batch_size=2, render_objects=1,
-                     field_samples=2, weights=LossWeights(), progress=False)  # fmt: skip
+                     field_samples=2, weights=LossWeights(), progress=False, threads=1)  # fmt: skip
     tc_d = asdict(tc)
     weights = tc_d.pop("weights")
     for k in ("model", "out", "data"):
