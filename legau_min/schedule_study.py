@@ -44,8 +44,8 @@ FRONTS = ("camera", "laptop", "mug (handle visible)")
 """The categories whose 5deg2cm is reported on its own: the ones with a front (and the mug whose handle shows)."""
 RECIPE_KEYS = ("config", "batch_size", "lr", "weight_decay", "warmup", "min_lr_ratio", "grad_clip",
                "clip_per_branch", "seed", "render_objects", "render_views")  # fmt: skip
-"""The training settings every run of the study must share (the steps differ by design; threads, validation and
-checkpoint cadence do not change the trajectory)."""
+"""The training settings every run of the study must share, with every loss weight both runs record (the steps
+differ by design; threads, validation and checkpoint cadence do not change the trajectory)."""
 
 
 def find_runs(runs: Path) -> dict[str, dict[int, Path]]:
@@ -98,6 +98,7 @@ def read_run(folder: Path, arm: str, n: int) -> dict:
     log = [json.loads(x) for x in log_file.read_text().splitlines() if x.strip()] if log_file.exists() else None
     curve = [[e["step"], e["metrics"]["5deg2cm"]] for e in log or blob.get("train_log") or [] if e.get("kind") == "val"]
     recipe = {k: tc.get(k) for k in RECIPE_KEYS}
+    recipe.update({f"weights.{k}": v for k, v in (tc.get("weights") or {}).items()})
     return {"val": val, "curve": curve, "elapsed_s": blob.get("elapsed_s"), "checkpoint": str(ckpt),
             "recipe": recipe}  # fmt: skip
 
@@ -122,7 +123,8 @@ def summarize(runs: Path) -> dict:
     recipes = {(arm, n): r["recipe"] for arm, by_n in table.items() for n, r in by_n.items()}
     first = next(iter(recipes.items()))
     for key, rec in recipes.items():
-        diff = [k for k in RECIPE_KEYS if rec[k] is not None and first[1][k] is not None and rec[k] != first[1][k]]
+        # a key one run lacks (an older checkpoint's, or a field-only loss weight without the field) is not compared
+        diff = [k for k in rec if rec[k] is not None and first[1].get(k) is not None and rec[k] != first[1][k]]
         if diff:
             raise BadInput(f"{key[0]}_{key[1]} and {first[0][0]}_{first[0][1]} differ in {', '.join(diff)}: "
                            "one recipe per study")  # fmt: skip

@@ -9,6 +9,7 @@ import torch
 from legau_min import schedule_study as ss
 from legau_min.checkpoints import save_checkpoint
 from legau_min.errors import BadInput
+from legau_min.losses import LossWeights
 from legau_min.train import TrainConfig
 
 torch.set_num_threads(1)
@@ -28,10 +29,17 @@ def test_choose_the_shortest_length_whose_doubling_gains_under_the_bar(scores, w
     assert ss.choose(scores) == want
 
 
-def _run(root, arm, n, model, step=None, steps=None, use_field_model=None, lr=1e-3, adopted=False, score=0.5):
+def _run(
+    root, arm, n, model, step=None, steps=None, use_field_model=None, lr=1e-3, adopted=False, score=0.5, weights=None
+):
     folder = root / f"{arm}_{n}"
     folder.mkdir()
-    tc = TrainConfig(steps=steps or n, lr=lr, model=ss.ARMS[arm] if use_field_model is None else use_field_model)
+    tc = TrainConfig(
+        steps=steps or n,
+        lr=lr,
+        model=ss.ARMS[arm] if use_field_model is None else use_field_model,
+        weights=weights or LossWeights(),
+    )
     log = [{"kind": "val", "step": k, "metrics": {"5deg2cm": score * k / n}} for k in (n // 2, n)]
     path = (root / f"adopted_{arm}_{n}.pt") if adopted else folder / "last.pt"
     save_checkpoint(path, model, step=step or n, tc=tc, train_log=log, elapsed_s=60.0 * n)
@@ -85,6 +93,13 @@ def test_missing_evaluation_another_recipe_and_no_runs_are_refused(tmp_path, mod
     _run(tmp_path, "no_field", 4, model, lr=2e-3)
     with pytest.raises(BadInput, match="differ in lr"):
         ss.summarize(tmp_path)
+    (tmp_path / "no_field_4").rename(tmp_path / "lr_run")  # out of the study
+    g = _run(tmp_path, "no_field", 4, model, weights=LossWeights(means_without_colour=True))
+    with pytest.raises(BadInput, match="differ in weights.means_without_colour"):
+        ss.summarize(tmp_path)
+    import shutil
+
+    shutil.rmtree(g)
     (f / "eval_val.json").unlink()
     with pytest.raises(BadInput, match="no eval_val.json; write it with `python -m legau_min eval"):
         ss.summarize(tmp_path)
