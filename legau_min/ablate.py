@@ -18,10 +18,10 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
                   attention, no decoder run, no field losses (full - tokens_only: what the field's losses add;
                   tokens_only - no_field: what 192 more learned tokens add)
     coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
-    observed, observed_anchored, anchored, means_no_colour
+    observed, observed_anchored, anchored, means_no_colour, observed_no_colour
                   the field of this object (data_samples/results/field.md): the observed points in the planes
                   (observed_planes, a variant), the means learning from the 3D terms alone (means_from_shape), both,
-                  and the means free of the colour terms only (means_without_colour)
+                  the means free of the colour terms only (means_without_colour), and observed with that
     nocs_pose     `full`'s checkpoints, pose by NOCS + RANSAC Umeyama instead of the pose head
     <arm>_refineN `<arm>`'s checkpoints, head pose refined for N steps through the field (refine.py)
 
@@ -119,6 +119,11 @@ ARMS = {
     ),
     "means_no_colour": Arm(
         "the colour terms do not move the means; depth and silhouette still do (a second splat)",
+        weights={"means_without_colour": True},
+    ),  # fmt: skip
+    "observed_no_colour": Arm(
+        "observed, and the colour terms do not move the means (depth and silhouette still do)",
+        model={"observed_planes": True},
         weights={"means_without_colour": True},
     ),  # fmt: skip
     # pose of objects with a front (issue: camera and laptop within 5 degrees and 2 centimetres)
