@@ -18,10 +18,12 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
                   attention, no decoder run, no field losses (full - tokens_only: what the field's losses add;
                   tokens_only - no_field: what 192 more learned tokens add)
     coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
-    observed, observed_anchored, anchored, means_no_colour, observed_no_colour
+    observed, observed_anchored, anchored, means_no_colour, observed_no_colour, template
                   the field of this object (data_samples/results/field.md): the observed points in the planes
                   (observed_planes, a variant), the means learning from the 3D terms alone (means_from_shape), both,
-                  the means free of the colour terms only (means_without_colour), and observed with that
+                  the means free of the colour terms only (means_without_colour, shipped since: `full`), observed
+                  with that, and the recipe before it (`template`); the first three with means_without_colour off,
+                  as they were screened
     nocs_pose     `full`'s checkpoints, pose by NOCS + RANSAC Umeyama instead of the pose head
     <arm>_refineN `<arm>`'s checkpoints, head pose refined for N steps through the field (refine.py)
 
@@ -108,18 +110,24 @@ ARMS = {
     "observed": Arm(
         "the observed points at their predicted NOCS, scattered into planes by a U-Net of their own",
         model={"observed_planes": True},
+        weights={"means_without_colour": False},
     ),  # fmt: skip
     "observed_anchored": Arm(
         "observed, and the means learn from the 3D terms alone (no rendered gradient)",
         model={"observed_planes": True},
-        weights={"means_from_shape": True},
+        weights={"means_from_shape": True, "means_without_colour": False},
     ),  # fmt: skip
     "anchored": Arm(
-        "the means learn from the 3D terms alone (no rendered gradient)", weights={"means_from_shape": True}
-    ),
+        "the means learn from the 3D terms alone (no rendered gradient)",
+        weights={"means_from_shape": True, "means_without_colour": False},
+    ),  # fmt: skip
     "means_no_colour": Arm(
-        "the colour terms do not move the means; depth and silhouette still do (a second splat)",
+        "the colour terms do not move the means; depth and silhouette still do (a second splat): shipped since",
         weights={"means_without_colour": True},
+    ),  # fmt: skip
+    "template": Arm(
+        "the recipe before means_without_colour: every rendered term moves the means (one splat)",
+        weights={"means_without_colour": False},
     ),  # fmt: skip
     "observed_no_colour": Arm(
         "observed, and the colour terms do not move the means (depth and silhouette still do)",
@@ -744,7 +752,7 @@ TRAJECTORY_FREE = ("out", "threads", "val_every", "val_samples", "log_every", "c
 FIELD_ONLY = ("render_objects", "render_views", "field_samples")
 FIELD_CONFIG = ("plane_channels", "plane_upsample", "gaussian_grid", "semantic_features", "decoder_hidden",
                 "field_from_points", "offset_cells", "scale_range", "init_opacity", "opacity_gain", "colour_from_points",
-                "nocs_from_field", "pose_reads_field")  # fmt: skip
+                "nocs_from_field", "pose_reads_field", "observed_planes", "observed_channels")  # fmt: skip
 """Config fields that only the field (the learnable planes, the Gaussian decoder) reads: a no-field model has
 no module they shape."""
 """TrainConfig fields (with the field terms' LossWeights) that a model without a field never reads."""
@@ -755,15 +763,14 @@ def adopt_differences(blob_tc: dict, settings: dict) -> list[str]:
     ignoring TRAJECTORY_FREE, and for a no-field job FIELD_ONLY and the field terms' weights; [] = the same run."""
     from dataclasses import asdict
 
-    from .losses import FIELD_TERMS, LossWeights
+    from .losses import ADDED_WEIGHTS, FIELD_TERMS, FIELD_WEIGHTS, LossWeights
     from .train import TrainConfig
 
     want = asdict(TrainConfig(config=settings["config"], data=settings["data"], steps=settings["steps"],
                               batch_size=settings["batch_size"], seed=settings["seed"], model=dict(settings["model"]),
                               weights=LossWeights(**settings.get("weights", {})), **settings["train"]))  # fmt: skip
     no_field = settings["model"].get("use_field") is False
-    field_w = {"rgb", "ssim", "depth", "feature", "mask", "occupancy", "anchor", "render_to_trunk", "shape_to_trunk",
-               "geometry_to_trunk", "feature_grad_to_geometry", *FIELD_TERMS}  # fmt: skip
+    field_w = {*FIELD_WEIGHTS, *FIELD_TERMS}
     diffs = []
     for k, v in want.items():
         if k in TRAJECTORY_FREE or (no_field and k in FIELD_ONLY):
@@ -774,7 +781,7 @@ def adopt_differences(blob_tc: dict, settings: dict) -> list[str]:
             for wk, wv in v.items():
                 if no_field and wk in field_w:
                     continue
-                tv = (theirs or {}).get(wk, defaults[wk])  # a field added later: the file used its default
+                tv = (theirs or {}).get(wk, ADDED_WEIGHTS.get(wk, defaults[wk]))  # added later: the value it had
                 if tv != wv:
                     diffs.append(f"weights.{wk}: {tv!r} vs {wv!r}")
         elif k == "data":

@@ -221,10 +221,10 @@ def main(argv=None) -> int:
         from .train import TrainConfig, TrainData
 
         data = TrainData(a.train_data, "train", model.image_encoder, load_feature_pca(model.cfg.image_encoder))
-        from .losses import LossWeights
+        from .losses import ADDED_WEIGHTS, LossWeights
 
         saved = (blob.get("train_config") or {}).get("weights") or {}  # the loss weights the checkpoint trained with
-        tc = TrainConfig(data=a.train_data, weights=LossWeights(**saved))
+        tc = TrainConfig(data=a.train_data, weights=LossWeights(**{**ADDED_WEIGHTS, **saved}))
         g = offset_gradients(model, data, tc)
         print("gradient norm on the decoder's offset rows, per weighted term (training batches of steps 4000-4003): "
               + ", ".join(f"{k} {v:.3f}" for k, v in sorted(g.items(), key=lambda kv: -kv[1])))  # fmt: skip

@@ -511,9 +511,13 @@ class LossWeights:
     template (0.0251; `python -m legau_min bench-field`, data_samples/results/field.md). Off: screened with the
     observed planes (variants.ObservedPlanes) on val at 5,000 steps, the pair moved the anchor and the Chamfer-L1
     (-6 %) but cost 0.05 of silhouette IoU (field.md).
-    `means_without_colour` stops only the colour terms' gradient to the means (RGB L1, SSIM, feature): the depth and
-    silhouette terms come from a second splat, without colours, whose means keep their gradient. It tests whether
-    the silhouette paid for `means_from_shape` because the mask term lost its hold on the means.
+    `means_without_colour` (on) stops only the colour terms' gradient to the means (RGB L1, SSIM, feature): the
+    depth and silhouette terms come from a second splat, without colours, whose means keep their gradient, so the
+    mask term holds the object's rim while the anchor, no longer drowned by the SSIM gradient, moves the means
+    towards the surface. On val at 5,000 steps over 2 seeds (field.md): Chamfer-L1 0.0296 -> 0.0281, the hidden
+    part 0.0295 -> 0.0280, silhouette IoU 0.854 -> 0.837, pose unchanged, +7 % on the step; the best of the levers
+    screened by the rule field.md states (the targets were out of reach). Files written before it was on lack the
+    field: they trained with it off (`ADDED_WEIGHTS`).
     """
 
     nocs: float = 2.0  # lambda_nocs, on the Smooth-L1 NOCS loss (paper)
@@ -535,7 +539,7 @@ class LossWeights:
     nocs_beta: float = 0.1  # Smooth-L1 threshold of the NOCS loss, NOCS units (NOCS's 0.1)
     feature_grad_to_geometry: bool = True  # the feature loss reaches opacity/geometry (one splat; features_geometry)
     means_from_shape: bool = False  # the Gaussians' means learn from the 3D terms alone (no rendered gradient)
-    means_without_colour: bool = False  # the colour terms (rgb, SSIM, feature) do not move the means (a second splat)
+    means_without_colour: bool = True  # the colour terms (rgb, SSIM, feature) do not move the means (a second splat)
 
     def __post_init__(self):
         if self.rotation_form not in ROTATION_FORMS:
@@ -545,14 +549,24 @@ class LossWeights:
             raise ValueError(f"LossWeights.pose_length is a length in metres (> 0) or None, got {self.pose_length!r}")
         if self.means_from_shape and self.means_without_colour:
             raise ValueError("LossWeights: means_from_shape already stops every rendered term at the means; "
-                             "means_without_colour stops the colour terms only: set one of them")  # fmt: skip
+                             "means_without_colour (on by default) stops the colour terms only: with "
+                             "means_from_shape=True set means_without_colour=False")  # fmt: skip
 
     @classmethod
     def paper(cls, **kw) -> LossWeights:
         """The paper's weights (sec. 4: nocs 2.0, pose 0.3, rgb 5.0, ssim 1.0, depth 0.02, feature 0.3) and its plain
-        sum: no silhouette term, no 3D terms, the full rendered gradient in the trunk."""
-        return cls(**{**dict(depth=0.02, mask=0.0, occupancy=0.0, anchor=0.0, render_to_trunk=1.0), **kw})
+        sum: no silhouette term, no 3D terms, the full rendered gradient in the trunk and in the means."""
+        d = dict(depth=0.02, mask=0.0, occupancy=0.0, anchor=0.0, render_to_trunk=1.0, means_without_colour=False)
+        return cls(**{**d, **kw})
 
+
+FIELD_WEIGHTS = ("rgb", "ssim", "depth", "feature", "mask", "occupancy", "anchor", "render_to_trunk", "shape_to_trunk",
+                 "geometry_to_trunk", "feature_grad_to_geometry", "means_from_shape", "means_without_colour")  # fmt: skip
+"""LossWeights fields that only the field's terms read: a model without a field trains the same whatever they are."""
+
+ADDED_WEIGHTS = {"means_without_colour": False}
+"""LossWeights fields whose default differs from the value used by files written before the field existed: a saved
+recipe that lacks one trained with this value (the shipped recipe turned it on after the field was added off)."""
 
 RENDERED_TERMS = ("rgb_l1", "rgb_ssim", "depth", "feature", "mask")
 """The terms computed from splatted Gaussians; with SHAPE_TERMS they form the field's branch."""

@@ -32,6 +32,7 @@ from pathlib import Path
 
 from .errors import ArgumentParser, BadInput
 from .files import atomic_write
+from .losses import ADDED_WEIGHTS, FIELD_WEIGHTS
 
 ARMS = {"full": {}, "no_field": {"use_field": False}}
 """Each arm's model overrides (train --model): the shipped recipe with and without the field."""
@@ -42,6 +43,8 @@ MAX_LENGTH = 20000
 VAL_KEYS = ("5deg2cm", "10deg5cm", "IoU75", "VUS@5deg2cm", "rot_deg_mean", "trans_cm_mean")
 FRONTS = ("camera", "laptop", "mug (handle visible)")
 """The categories whose 5deg2cm is reported on its own: the ones with a front (and the mug whose handle shows)."""
+FIELD_ONLY = ("render_objects", "render_views")
+"""RECIPE_KEYS that a model without a field never reads (not compared for a no_field run)."""
 RECIPE_KEYS = ("config", "batch_size", "lr", "weight_decay", "warmup", "min_lr_ratio", "grad_clip",
                "clip_per_branch", "seed", "render_objects", "render_views")  # fmt: skip
 """The training settings every run of the study must share, with every loss weight both runs record (the steps
@@ -71,7 +74,8 @@ def run_checkpoint(folder: Path) -> Path:
 def read_run(folder: Path, arm: str, n: int) -> dict:
     """One run's val metrics, its training-time val curve, its wall time and recipe, after checking that its
     checkpoint ran N steps of the arm's model."""
-    from .checkpoints import read_checkpoint
+    from .ablate import FIELD_CONFIG
+    from .checkpoints import ADDED_SWITCHES, read_checkpoint
 
     ckpt = run_checkpoint(folder)
     blob = read_checkpoint(ckpt)
@@ -79,8 +83,9 @@ def read_run(folder: Path, arm: str, n: int) -> dict:
     if blob["step"] != n or tc.get("steps") != n:
         raise BadInput(f"{folder}: its checkpoint {ckpt} stopped at step {blob['step']} of a {tc.get('steps')}-step "
                        f"schedule, not {n}; finish it with `train --resume --out {folder}`")  # fmt: skip
-    if (tc.get("model") or {}) != ARMS[arm]:
-        raise BadInput(f"{folder}: trained with --model {json.dumps(tc.get('model') or {})}, not the arm {arm}'s "
+    model = {**ADDED_SWITCHES, **blob["model_config"]}  # the model it trained (a switch added later: off then)
+    if model["use_field"] != ARMS[arm].get("use_field", True):
+        raise BadInput(f"{folder}: its model has use_field={model['use_field']}, not the arm {arm}'s "
                        f"{json.dumps(ARMS[arm])}")  # fmt: skip
     ev = folder / "eval_val.json"
     if not ev.exists():
@@ -98,7 +103,13 @@ def read_run(folder: Path, arm: str, n: int) -> dict:
     log = [json.loads(x) for x in log_file.read_text().splitlines() if x.strip()] if log_file.exists() else None
     curve = [[e["step"], e["metrics"]["5deg2cm"]] for e in log or blob.get("train_log") or [] if e.get("kind") == "val"]
     recipe = {k: tc.get(k) for k in RECIPE_KEYS}
-    recipe.update({f"weights.{k}": v for k, v in (tc.get("weights") or {}).items()})
+    weights = {**ADDED_WEIGHTS, **(tc.get("weights") or {})}  # a file older than a weight trained with its old value
+    if arm == "no_field":  # what only the field reads cannot change a no-field run
+        weights = {k: v for k, v in weights.items() if k not in FIELD_WEIGHTS}
+        recipe.update(dict.fromkeys(FIELD_ONLY))
+    recipe.update({f"weights.{k}": v for k, v in weights.items()})
+    skip = ("mean_sizes", "use_field", *(FIELD_CONFIG if arm == "no_field" else ()))  # the arm; the data's sizes
+    recipe.update({f"model.{k}": v for k, v in model.items() if k not in skip})
     return {"val": val, "curve": curve, "elapsed_s": blob.get("elapsed_s"), "checkpoint": str(ckpt),
             "recipe": recipe}  # fmt: skip
 
@@ -121,13 +132,15 @@ def summarize(runs: Path) -> dict:
         raise BadInput(f"{runs}: no run folders named full_N or no_field_N")
     table = {arm: {n: read_run(f, arm, n) for n, f in sorted(by_n.items())} for arm, by_n in found.items()}
     recipes = {(arm, n): r["recipe"] for arm, by_n in table.items() for n, r in by_n.items()}
-    first = next(iter(recipes.items()))
+    firsts = [next(iter(recipes.items()))]  # the first run, and the first of each arm (for what only the field reads)
+    firsts += [next((k, r) for k, r in recipes.items() if k[0] == arm) for arm in table if table[arm]]
     for key, rec in recipes.items():
-        # a key one run lacks (an older checkpoint's, or a field-only loss weight without the field) is not compared
-        diff = [k for k in rec if rec[k] is not None and first[1].get(k) is not None and rec[k] != first[1][k]]
-        if diff:
-            raise BadInput(f"{key[0]}_{key[1]} and {first[0][0]}_{first[0][1]} differ in {', '.join(diff)}: "
-                           "one recipe per study")  # fmt: skip
+        for first in firsts:
+            # a key one run lacks (what only the field reads, in a no-field run) is not compared
+            diff = [k for k in rec if rec[k] is not None and first[1].get(k) is not None and rec[k] != first[1][k]]
+            if diff:
+                raise BadInput(f"{key[0]}_{key[1]} and {first[0][0]}_{first[0][1]} differ in {', '.join(diff)}: "
+                               "one recipe per study")  # fmt: skip
     per_arm = {arm: choose({n: r["val"]["5deg2cm"] for n, r in by_n.items()}) for arm, by_n in table.items() if by_n}
     chosen = None if None in per_arm.values() or not per_arm else max(per_arm.values())
     return {

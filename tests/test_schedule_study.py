@@ -8,11 +8,23 @@ import torch
 
 from legau_min import schedule_study as ss
 from legau_min.checkpoints import save_checkpoint
+from legau_min.encoder import load_image_encoder
 from legau_min.errors import BadInput
 from legau_min.losses import LossWeights
+from legau_min.model import LEGAU, Config
 from legau_min.train import TrainConfig
 
 torch.set_num_threads(1)
+
+
+def tiny(**kw):
+    torch.manual_seed(0)
+    return LEGAU(Config.tiny(feature_dim=16, **kw), image_encoder=load_image_encoder()).eval()
+
+
+@pytest.fixture(scope="module")
+def nofield_model():
+    return tiny(use_field=False)
 
 
 @pytest.mark.parametrize("scores, want", [
@@ -32,6 +44,9 @@ def test_choose_the_shortest_length_whose_doubling_gains_under_the_bar(scores, w
 def _run(
     root, arm, n, model, step=None, steps=None, use_field_model=None, lr=1e-3, adopted=False, score=0.5, weights=None
 ):
+    """A run folder of the study; `model` is saved for a full_N folder, a no-field tiny model for no_field_N."""
+    if arm == "no_field" and model.cfg.use_field:
+        model = tiny(use_field=False)
     folder = root / f"{arm}_{n}"
     folder.mkdir()
     tc = TrainConfig(
@@ -78,9 +93,11 @@ def test_summary_reads_every_run_and_writes_the_files(tmp_path, model, capsys):
 @pytest.mark.parametrize("defect, message", [
     ({"step": 3}, "stopped at step 3"),  # an unfinished run
     ({"steps": 8}, "of a 8-step schedule"),  # a run of another length in this folder
-    ({"use_field_model": {"observed_planes": True}}, "not the arm full"),
+    ({"no_field": True}, "use_field=False, not the arm full"),  # a no-field model in a full_N folder
 ])  # fmt: skip
-def test_a_run_that_is_not_what_its_folder_says_is_refused(tmp_path, model, defect, message):
+def test_a_run_that_is_not_what_its_folder_says_is_refused(tmp_path, model, nofield_model, defect, message):
+    if defect.pop("no_field", False):
+        model = nofield_model
     _run(tmp_path, "full", 4, model, **defect)
     with pytest.raises(BadInput, match=message):
         ss.summarize(tmp_path)
@@ -94,12 +111,16 @@ def test_missing_evaluation_another_recipe_and_no_runs_are_refused(tmp_path, mod
     with pytest.raises(BadInput, match="differ in lr"):
         ss.summarize(tmp_path)
     (tmp_path / "no_field_4").rename(tmp_path / "lr_run")  # out of the study
-    g = _run(tmp_path, "no_field", 4, model, weights=LossWeights(means_without_colour=True))
-    with pytest.raises(BadInput, match="differ in weights.means_without_colour"):
-        ss.summarize(tmp_path)
+    _run(tmp_path, "no_field", 4, model, weights=LossWeights(means_without_colour=False, mask=1.0))
+    assert ss.summarize(tmp_path)["runs"]["no_field"]  # what only the field reads cannot tell no-field runs apart
     import shutil
 
-    shutil.rmtree(g)
+    for other, what in ((dict(weights=LossWeights(means_without_colour=False)), "weights.means_without_colour"),
+                        (dict(model=tiny(offset_cells=0.5)), "model.offset_cells")):  # fmt: skip
+        g = _run(tmp_path, "full", 8, **{"model": model, **other})
+        with pytest.raises(BadInput, match=f"differ in {what}"):
+            ss.summarize(tmp_path)
+        shutil.rmtree(g)
     (f / "eval_val.json").unlink()
     with pytest.raises(BadInput, match="no eval_val.json; write it with `python -m legau_min eval"):
         ss.summarize(tmp_path)

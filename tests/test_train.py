@@ -496,7 +496,8 @@ def test_means_from_shape_stops_the_rendered_gradient_to_the_means_only(tmp_path
     """LossWeights.means_from_shape: each rendered term's gradient on the decoder's offset rows (the only output rows
     that move the means) is zero, the anchor's is not, and the rendered terms still reach the opacity row."""
     out_rows = {(on, k): v for on in (False, True)
-                for k, v in _output_row_grads(tmp_path, enc, data, LossWeights(means_from_shape=on)).items()}  # fmt: skip
+                for k, v in _output_row_grads(tmp_path, enc, data,
+                                              LossWeights(means_from_shape=on, means_without_colour=False)).items()}  # fmt: skip
     for k in ("rgb_ssim", "depth", "mask"):
         assert out_rows[False, k][0] > 0 and out_rows[True, k][0] == 0.0
         assert out_rows[True, k][1] == pytest.approx(out_rows[False, k][1], rel=1e-5)  # opacity: as before
@@ -516,8 +517,9 @@ def test_means_without_colour_stops_only_the_colour_terms_at_the_means(tmp_path,
     for k in ("depth", "mask", "anchor"):
         assert rows[True, k][0] > 0
         assert rows[True, k] == pytest.approx(rows[False, k], rel=1e-5)
-    with pytest.raises(ValueError, match="set one of them"):
-        LossWeights(means_from_shape=True, means_without_colour=True)
+    with pytest.raises(ValueError, match="set means_without_colour=False"):
+        LossWeights(means_from_shape=True)  # means_without_colour is on by default
+    assert not LossWeights.paper().means_without_colour  # the paper's plain sum
 
 
 def test_bench_train_compare_times_both_checkpoints_alternately(capsys, tiny_ckpt, monkeypatch):
