@@ -103,9 +103,9 @@ class Config:
     feature_dim: int = 16  # C_f, feature channels per Gaussian; must equal the FeaturePCA width of the targets
     decoder_hidden: int = 64  # hidden width of the Gaussian attribute MLP
     field_from_points: bool = False  # a variant, in variants.py; off: no measurable gain on val over 2 seeds (field.md)
-    observed_planes: bool = False  # a variant, in variants.py (the observed points scattered into planes by a U-Net
-    # of their own); off: with means_from_shape, Chamfer -6 % but silhouette IoU -0.05 on val (field.md)
-    observed_channels: int = 16  # width of that variant's per-point MLP and of its U-Net's top level
+    observed_planes: bool = True  # the observed points at their predicted NOCS, scattered into planes by a U-Net of
+    # their own and added to the decoded planes (ObservedPlanes): the field reads this instance (field.md)
+    observed_channels: int = 16  # width of ObservedPlanes' per-point MLP and of its U-Net's top level
     offset_cells: float = 1.0  # a Gaussian moves at most this many cells from its grid centre (tanh bound)
     scale_range: tuple = (0.1, 1.1)  # per-axis scale = cell * (lo + (hi - lo) sigmoid(.)): starts at 0.6 cell
     init_opacity: float = 0.1  # opacity at initialisation (mostly transparent)
@@ -153,12 +153,12 @@ class Config:
         """The paper's dimensions (section 4): L = 12, width 256, planes 3 x 32 x 32 x 32, K = 131,072.
 
         K is a regular 64 x 32 x 64 grid (x, y, z) of the canonical cube (the paper says "uniformly sampled grid
-        centres" without the layout). M = 32*32 = 1024 local tokens = N, so every point is a token. The text
+        centres" without the layout); the decoder reads the refined planes alone (no `ObservedPlanes`). M = 32*32 = 1024 local tokens = N, so every point is a token. The text
         step is the paper's cross-attention to one token. Constructible and countable; not meant for a CPU.
         """
         d = dict(width=256, n_heads=8, n_blocks=12, mlp_ratio=4.0, pointnet_hidden=(128, 128), plane_res=32)
         d.update(plane_channels=32, plane_upsample=1, gaussian_grid=(64, 32, 64), text_mode="cross1")
-        d.update(decoder_hidden=128, head_hidden=256, pose_hidden=128)
+        d.update(decoder_hidden=128, head_hidden=256, pose_hidden=128, observed_planes=False)
         return cls(**{**d, **kw})
 
     def __post_init__(self):
@@ -176,7 +176,8 @@ class Config:
             raise ValueError(f"Config.pose_heads must be 'one' or 'three', got {self.pose_heads!r}")
         if self.use_field and self.field_from_points and self.observed_planes:
             raise ValueError(
-                "Config.observed_planes and field_from_points both write the points into the planes: choose one"
+                "Config.observed_planes (on by default) and field_from_points both write the points into the planes: "
+                "with field_from_points=True set observed_planes=False"
             )
         if self.nocs_from_field and self.nocs_second_pass:
             raise ValueError(
@@ -195,18 +196,17 @@ class Config:
 
 
 VARIANT_SWITCHES = {"nocs_from_field": True, "nocs_second_pass": True, "pose_reads_field": True,
-                    "field_from_points": True, "pose_heads": "three", "nocs_confidence": True,
-                    "observed_planes": True}  # fmt: skip
+                    "field_from_points": True, "pose_heads": "three", "nocs_confidence": True}  # fmt: skip
 """Config switches of the rejected variants, each with the value that turns it on: LEGAU refuses them,
 variants.build_model builds them."""
 
 
 def variant_switches(cfg: Config) -> list[str]:
-    """The VARIANT_SWITCHES on in cfg that change the model: field_from_points and observed_planes only with the field
-    (without it there is no decoder to write into; the shipped no-field checkpoint was saved with field_from_points
-    on, its default then)."""
+    """The VARIANT_SWITCHES on in cfg that change the model: field_from_points only with the field (without it there
+    is no decoder to write into; the shipped no-field checkpoint was saved with field_from_points on, its default
+    then)."""
     return [s for s, on in VARIANT_SWITCHES.items()
-            if getattr(cfg, s) == on and (s not in ("field_from_points", "observed_planes") or cfg.use_field)]  # fmt: skip
+            if getattr(cfg, s) == on and (s != "field_from_points" or cfg.use_field)]  # fmt: skip
 
 
 # --------------------------------------------------------------------------------------------------
@@ -595,6 +595,75 @@ class PlaneUpsample(nn.Module):
         return x.permute(0, 2, 3, 1).reshape(B, P, 2 * R, 2 * R, C)
 
 
+def project_to_planes(xyz: torch.Tensor, feats: torch.Tensor, res: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Scatter-mean point features into the three planes: the inverse of `sample_triplane`'s read (ConvONet).
+
+    xyz: (B, N, 3) canonical positions in [-0.5, 0.5]^3 (outside: held at the border texel); feats: (B, N, D).
+    Returns (mean (B, 3, res, res, D) channels last, [b, p, row j (v), column i (u)] with (u, v) = PLANE_AXES[p] as
+    in `sample_triplane`: texel (j, i) of plane p holds the mean feature of the points whose projection falls in it
+    (nearest texel), zero where none does; count (B, 3, res, res), how many points fell in each texel).
+    """
+    B, N, D = feats.shape
+    cells = ((xyz + 0.5) * res).floor().long().clamp(0, res - 1)  # (B, N, 3) texel index per axis
+    means, counts = [], []
+    for a, b in PLANE_AXES:
+        k = cells[..., b] * res + cells[..., a]  # (B, N): row v = axis b, column u = axis a
+        total = feats.new_zeros(B, res * res, D).scatter_add_(1, k[..., None].expand(-1, -1, D), feats)
+        count = feats.new_zeros(B, res * res).scatter_add_(1, k, torch.ones_like(k, dtype=feats.dtype))
+        means.append((total / count.clamp_min(1)[..., None]).view(B, res, res, D))
+        counts.append(count.view(B, res, res))
+    return torch.stack(means, 1), torch.stack(counts, 1)
+
+
+class ObservedPlanes(nn.Module):
+    """The observation as three planes: what this instance's surface looks like where it was seen (ConvONet).
+
+    Not in the paper (Config.observed_planes; ConvONet). The transformer's plane tokens reach the decoder behind the
+    trunk's 0.01 gradient factor, shaped for pose, and decoded alone they give each category's average shape: a field
+    nearly as close to another instance of its category as to its own (data_samples/results/field.md).
+    These planes carry the instance: each observed point, at its predicted canonical position (the NOCS head's
+    output, without its gradient, so the field's losses do not move the NOCS), gets a per-point MLP of
+    [position, refined token, fused feature, colour]; the features are scatter-averaged into the three planes at
+    the decoder's resolution R' (`project_to_planes`), joined by the mean position in each texel (where inside the
+    cell the surface was seen: the sub-cell offset) and log(1 + count), and refined by a small U-Net
+    (R' -> R'/2 -> R'/4 and back, skip connections; the planes are stacked as a batch and share its weights, a learned
+    per-plane bias tells them apart) whose receptive field spans the plane, so the hidden side can be completed from
+    the seen one. Its parameters get the field's losses at full weight; the point features it reads come from the
+    trunk behind the same factor as the plane tokens (LEGAU.decoder_inputs), so the trunk stays shaped for pose.
+    The output layer starts at zero: untrained, the decoder reads the transformer's planes alone.
+
+    forward(xyz (B, N, 3), feats (B, N, F)) -> (B, 3, R', R', C_F) channels last, added to the decoded planes.
+    """
+
+    def __init__(self, cfg: Config):
+        super().__init__()
+        D, CF = cfg.observed_channels, cfg.plane_channels
+        self.res = cfg.plane_res * cfg.plane_upsample
+        self.point_mlp = mlp([3 + 2 * cfg.width + 3, 2 * D, D])
+        self.plane_bias = nn.Parameter(torch.zeros(3, D + 4, 1, 1))
+        conv = lambda i, o, s=1: nn.Conv2d(i, o, 3, stride=s, padding=1)  # noqa: E731
+        self.top = conv(D + 4, D)  # R'
+        self.down1, self.down2 = conv(D, 2 * D, 2), conv(2 * D, 2 * D, 2)  # R'/2, R'/4
+        self.up2, self.up1 = conv(4 * D, 2 * D), conv(3 * D, D)  # back to R'/2, then R'
+        self.out = nn.Conv2d(D, CF, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
+        B, res = len(xyz), self.res
+        h = self.point_mlp(torch.cat([xyz, feats], -1))  # (B, N, D)
+        mean, count = project_to_planes(xyz, torch.cat([h, xyz], -1), res)  # (B, 3, R', R', D + 3), (B, 3, R', R')
+        x = torch.cat([mean, torch.log1p(count)[..., None]], -1).permute(0, 1, 4, 2, 3)  # (B, 3, D + 4, R', R')
+        x = (x + self.plane_bias).flatten(0, 1)  # (3B, D + 4, R', R')
+        up = lambda t: F.interpolate(t, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
+        x0 = F.silu(self.top(x))
+        x1 = F.silu(self.down1(x0))
+        x2 = F.silu(self.down2(x1))
+        x1 = F.silu(self.up2(torch.cat([up(x2), x1], 1)))
+        x0 = F.silu(self.up1(torch.cat([up(x1), x0], 1)))
+        return self.out(x0).view(B, 3, -1, res, res).permute(0, 1, 3, 4, 2)  # (B, 3, R', R', C_F)
+
+
 class GaussianDecoder(nn.Module):
     """Feature Gaussians from the refined triplane, in the canonical cube [-0.5, 0.5]^3.
 
@@ -610,8 +679,13 @@ class GaussianDecoder(nn.Module):
     Training also gives the field a 3D target from the mesh (losses.shape_losses): the paper supervises it by
     rendering alone. What it returns:
 
-    forward(plane_tokens: (B, 3, R, R, C), base_colour) = attributes(planes(plane_tokens), base_colour), a dict of
-    (B, K, .) tensors:
+    - The observation (Config.observed_planes, `ObservedPlanes`): the observed points, placed at their predicted
+      NOCS, are scattered into three planes of their own, refined by a small U-Net and added to the decoded planes,
+      so the field reads this instance and not only the category's average (the paper's planes are learned tokens
+      refined by attention alone).
+
+    forward(plane_tokens: (B, 3, R, R, C), base_colour, points) = attributes(planes(plane_tokens) [+ observed(*points)],
+    base_colour), a dict of (B, K, .) tensors:
       means (B, K, 3)      grid centre + offset, |offset| <= offset_cells cells per axis (tanh bound)
       quats (B, K, 4)      (w, x, y, z), normalize(raw + (1, 0, 0, 0)): identity at initialisation
       scales (B, K, 3)     linear, cell * (lo + (hi - lo) sigmoid(raw)), with cell the geometric-mean cell side
@@ -649,12 +723,14 @@ class GaussianDecoder(nn.Module):
             nn.init.normal_(self.out.weight[-self.n_feat :], std=0.1)
 
     def build_planes(self, cfg: Config) -> None:
-        """The layers of `planes`: the projection of the tokens to C_F channels and the upsampling stages. (A method
-        so that a subclass can add layers to the planes whose initialisation is drawn here, before the MLP's.)"""
+        """The layers of `planes`: the projection of the tokens to C_F channels, the upsampling stages and the
+        observation's planes. (A method so that a subclass can add layers to the planes whose initialisation is drawn
+        here, before the MLP's.)"""
         self.to_planes = nn.Sequential(nn.LayerNorm(cfg.width), nn.Linear(cfg.width, cfg.plane_channels))
         self.upsample = nn.ModuleList(
             PlaneUpsample(cfg.plane_channels) for _ in range(int(math.log2(cfg.plane_upsample)))
         )
+        self.observed = ObservedPlanes(cfg) if cfg.observed_planes else None
 
     def planes(self, plane_tokens: torch.Tensor) -> torch.Tensor:
         """The decoded planes that eq. 2 reads: (B, 3, R, R, C) refined tokens -> (B, 3, R', R', C_F), channels last,
@@ -664,10 +740,16 @@ class GaussianDecoder(nn.Module):
             planes = up(planes)
         return planes
 
-    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None) -> dict:
+    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None, points=None) -> dict:
         """plane_tokens (B, 3, R, R, C); base_colour (B, 3) in (0, 1) or None: the colour every Gaussian starts from
-        (the observed points' mean colour, Config.colour_from_points), else grey 0.5."""
-        return self.attributes(self.planes(plane_tokens), base_colour)
+        (the observed points' mean colour, Config.colour_from_points), else grey 0.5; points (Config.observed_planes):
+        (xyz (B, N, 3) the points' predicted canonical positions, feats (B, N, 2C + 3)), from `observed_points`."""
+        planes = self.planes(plane_tokens)
+        if self.observed is not None:
+            if points is None:
+                raise ValueError("Config.observed_planes: the decoder needs points=(xyz, feats) (LEGAU passes them)")
+            planes = planes + self.observed(*points)
+        return self.attributes(planes, base_colour)
 
     def attributes(self, planes: torch.Tensor, base_colour: torch.Tensor | None = None) -> dict:
         """Eq. 2 at the K grid centres of the decoded planes (B, 3, R', R', C_F), then eq. 3: the attribute MLP and
@@ -830,6 +912,20 @@ def scale_grad(x: torch.Tensor, factor: float) -> torch.Tensor:
     return d + factor * (x - d)
 
 
+def observed_points(out, t, point_tokens: torch.Tensor, rows, field_grad_scale: float) -> tuple:
+    """What `ObservedPlanes` reads: the points where the NOCS head puts them, with what the network knows of them.
+
+    xyz (B, N, 3) = the predicted NOCS - 0.5, without its gradient (the field's losses must not move the NOCS);
+    feats (B, N, 2C + 3) = [refined token, fused point feature, colour], behind the trunk's gradient factor like the
+    plane tokens. Both are kept in out.extras["field_points"] (training's second decode reads them again) and returned
+    for the rendered rows: ((xyz[rows], feats[rows]),), the decoder's extra argument.
+    """
+    xyz = out.nocs.detach() - 0.5  # where the points sit in the canonical frame: the NOCS, without its gradient
+    feats = torch.cat([point_tokens, t.point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
+    out.extras["field_points"] = (xyz, feats)
+    return ((xyz[rows], scale_grad(feats[rows], field_grad_scale)),)
+
+
 class LEGAU(nn.Module):
     """The LEGAU network: forward(batch) -> LEGAUOutput.
 
@@ -963,9 +1059,9 @@ class LEGAU(nn.Module):
             setattr(out, k, v)
 
     def decoder_inputs(self, out, t, point_tokens, rows, field_grad_scale) -> tuple:
-        """What the Gaussian decoder reads besides the planes and the base colour: nothing in the model that
-        ships (variants.CoupledLEGAU passes the observed points here)."""
-        return ()
+        """What the Gaussian decoder reads besides the planes and the base colour: with Config.observed_planes the
+        observed points at their predicted NOCS (`observed_points`), else nothing."""
+        return observed_points(out, t, point_tokens, rows, field_grad_scale) if self.cfg.observed_planes else ()
 
     def tokens(self, batch, image_features: torch.Tensor | None = None) -> LEGAUTokens:
         """The first stage of `forward`: the embeddings assembled into one token sequence (a LEGAUTokens).

@@ -343,7 +343,9 @@ def _redecode(model, out, S: int, factor: float) -> dict:
     trunk scaled by `factor` (the same values; the decoder gets its full gradient)."""
     base = out.extras["base_colour"]
     planes = scale_grad(out.plane_tokens[:S], factor)
-    pts = out.extras.get("field_points")  # variants.PointsDecoder (Config.field_from_points) reads them too
+    pts = out.extras.get(
+        "field_points"
+    )  # ObservedPlanes (Config.observed_planes) reads them, as variants.PointsDecoder does
     pts = () if pts is None else ((pts[0][:S], scale_grad(pts[1][:S], factor)),)
     return distributed.unwrap(model).gaussians(planes, None if base is None else base[:S], *pts)
 

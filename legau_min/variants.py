@@ -19,12 +19,8 @@ what the study found (data_samples/results/):
   the decoded planes at their predicted NOCS (ConvONet). At 800 steps on val over two seeds (field.md), the means
   differ by less than two seeds of one arm do (with it against without: Chamfer 0.0385 against 0.0373, 10deg5cm
   0.652 against 0.658).
-- `observed_planes` (`ObservedDecoder`, `ObservedPlanes`): the observed points at their predicted NOCS, encoded per
-  point, scatter-averaged into the three planes with their mean position and count, and refined by a small U-Net
-  of their own whose output is added to the decoded planes (ConvONet; a successor of field_from_points with its own
-  full-gradient path and a receptive field across the plane). Screened with `LossWeights.means_from_shape` on val at
-  5,000 steps over 2 seeds (field.md): Chamfer-L1 0.0296 -> 0.0278, own / other 0.90 -> 0.88, pose unchanged
-  (5deg2cm 74.3 -> 74.9), but silhouette IoU 0.854 -> 0.806: not shipped.
+- `observed_planes` was one of them (`ObservedPlanes`, screened with two ways of training the Gaussians' means,
+  field.md); with `LossWeights.means_without_colour` it ships, in model.py, and is no longer a variant.
 - `pose_heads="three"` (`ThreePoseHeads`): the paper's separate MLP_R, MLP_t, MLP_s (eqs. 7-8), each with its own
   hidden layer on the pooled features, in place of the one MLP that outputs all 12 numbers. Rejected:
   data_samples/results/front_pose.md (screened together with `pose_length` and `rotation_form` on val at 5,000
@@ -57,16 +53,16 @@ import torch.nn.functional as F
 
 from .model import (
     LEGAU,
-    PLANE_AXES,
     Config,
     GaussianDecoder,
     NOCSHead,
     PoseHead,
     interp_matrix,
     mlp,
+    observed_points,
+    project_to_planes,
     sample_triplane,
     sample_triplane_grid,
-    scale_grad,
     variant_switches,
 )
 
@@ -212,77 +208,8 @@ class NOCSConfidence(nn.Module):
 
 
 # --------------------------------------------------------------------------------------------------
-# field_from_points: the observation written into the decoded planes
+# field_from_points: the observation written into the decoded planes (model.project_to_planes)
 # --------------------------------------------------------------------------------------------------
-
-
-def project_to_planes(xyz: torch.Tensor, feats: torch.Tensor, res: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Scatter-mean point features into the three planes: the inverse of `sample_triplane`'s read (ConvONet).
-
-    xyz: (B, N, 3) canonical positions in [-0.5, 0.5]^3 (outside: held at the border texel); feats: (B, N, D).
-    Returns (mean (B, 3, res, res, D) channels last, [b, p, row j (v), column i (u)] with (u, v) = PLANE_AXES[p] as
-    in `sample_triplane`: texel (j, i) of plane p holds the mean feature of the points whose projection falls in it
-    (nearest texel), zero where none does; count (B, 3, res, res), how many points fell in each texel).
-    """
-    B, N, D = feats.shape
-    cells = ((xyz + 0.5) * res).floor().long().clamp(0, res - 1)  # (B, N, 3) texel index per axis
-    means, counts = [], []
-    for a, b in PLANE_AXES:
-        k = cells[..., b] * res + cells[..., a]  # (B, N): row v = axis b, column u = axis a
-        total = feats.new_zeros(B, res * res, D).scatter_add_(1, k[..., None].expand(-1, -1, D), feats)
-        count = feats.new_zeros(B, res * res).scatter_add_(1, k, torch.ones_like(k, dtype=feats.dtype))
-        means.append((total / count.clamp_min(1)[..., None]).view(B, res, res, D))
-        counts.append(count.view(B, res, res))
-    return torch.stack(means, 1), torch.stack(counts, 1)
-
-
-class ObservedPlanes(nn.Module):
-    """The observation as three planes: what this instance's surface looks like where it was seen (ConvONet).
-
-    Not in the paper (Config.observed_planes; ConvONet). The transformer's plane tokens reach the decoder behind the
-    trunk's 0.01 gradient factor, shaped for pose, and decoded alone they give each category's average shape
-    (data_samples/results/field.md).
-    These planes carry the instance: each observed point, at its predicted canonical position (the NOCS head's
-    output, without its gradient, so the field's losses do not move the NOCS), gets a per-point MLP of
-    [position, refined token, fused feature, colour]; the features are scatter-averaged into the three planes at
-    the decoder's resolution R' (`project_to_planes`), joined by the mean position in each texel (where inside the
-    cell the surface was seen: the sub-cell offset) and log(1 + count), and refined by a small U-Net
-    (R' -> R'/2 -> R'/4 and back, skip connections; the planes are stacked as a batch and share its weights, a learned
-    per-plane bias tells them apart) whose receptive field spans the plane, so the hidden side can be completed from
-    the seen one. Its parameters get the field's losses at full weight; the point features it reads come from the
-    trunk behind the same factor as the plane tokens (LEGAU.decoder_inputs), so the trunk stays shaped for pose.
-    The output layer starts at zero: untrained, the decoder reads the transformer's planes alone.
-
-    forward(xyz (B, N, 3), feats (B, N, F)) -> (B, 3, R', R', C_F) channels last, added to the decoded planes.
-    """
-
-    def __init__(self, cfg: Config):
-        super().__init__()
-        D, CF = cfg.observed_channels, cfg.plane_channels
-        self.res = cfg.plane_res * cfg.plane_upsample
-        self.point_mlp = mlp([3 + 2 * cfg.width + 3, 2 * D, D])
-        self.plane_bias = nn.Parameter(torch.zeros(3, D + 4, 1, 1))
-        conv = lambda i, o, s=1: nn.Conv2d(i, o, 3, stride=s, padding=1)  # noqa: E731
-        self.top = conv(D + 4, D)  # R'
-        self.down1, self.down2 = conv(D, 2 * D, 2), conv(2 * D, 2 * D, 2)  # R'/2, R'/4
-        self.up2, self.up1 = conv(4 * D, 2 * D), conv(3 * D, D)  # back to R'/2, then R'
-        self.out = nn.Conv2d(D, CF, 1)
-        nn.init.zeros_(self.out.weight)
-        nn.init.zeros_(self.out.bias)
-
-    def forward(self, xyz: torch.Tensor, feats: torch.Tensor) -> torch.Tensor:
-        B, res = len(xyz), self.res
-        h = self.point_mlp(torch.cat([xyz, feats], -1))  # (B, N, D)
-        mean, count = project_to_planes(xyz, torch.cat([h, xyz], -1), res)  # (B, 3, R', R', D + 3), (B, 3, R', R')
-        x = torch.cat([mean, torch.log1p(count)[..., None]], -1).permute(0, 1, 4, 2, 3)  # (B, 3, D + 4, R', R')
-        x = (x + self.plane_bias).flatten(0, 1)  # (3B, D + 4, R', R')
-        up = lambda t: F.interpolate(t, scale_factor=2, mode="bilinear", align_corners=False)  # noqa: E731
-        x0 = F.silu(self.top(x))
-        x1 = F.silu(self.down1(x0))
-        x2 = F.silu(self.down2(x1))
-        x1 = F.silu(self.up2(torch.cat([up(x2), x1], 1)))
-        x0 = F.silu(self.up1(torch.cat([up(x1), x0], 1)))
-        return self.out(x0).view(B, 3, -1, res, res).permute(0, 1, 3, 4, 2)  # (B, 3, R', R', C_F)
 
 
 class PointsDecoder(GaussianDecoder):
@@ -316,25 +243,6 @@ class PointsDecoder(GaussianDecoder):
         return self.attributes(planes + obs.reshape(planes.shape), base_colour)
 
 
-class ObservedDecoder(GaussianDecoder):
-    """The Gaussian decoder with `ObservedPlanes` added to its decoded planes (Config.observed_planes).
-
-    forward(plane_tokens, base_colour, points) with points = (xyz (B, N, 3) the points' predicted canonical
-    positions, feats (B, N, 2C + 3)), which CoupledLEGAU passes (and keeps in LEGAUOutput.extras["field_points"]).
-    Rejected: data_samples/results/field.md (with LossWeights.means_from_shape, screened on val at 5,000 steps over 2
-    seeds: Chamfer-L1 0.0296 -> 0.0278 and own / other 0.90 -> 0.88, but silhouette IoU 0.854 -> 0.806).
-    """
-
-    def build_planes(self, cfg: Config) -> None:
-        super().build_planes(cfg)
-        self.observed = ObservedPlanes(cfg)
-
-    def forward(self, plane_tokens: torch.Tensor, base_colour: torch.Tensor | None = None, points=None) -> dict:
-        if points is None:
-            raise ValueError("Config.observed_planes: the decoder needs points=(xyz, feats) (CoupledLEGAU passes them)")
-        return self.attributes(self.planes(plane_tokens) + self.observed(*points), base_colour)
-
-
 # --------------------------------------------------------------------------------------------------
 # The model with the variants
 # --------------------------------------------------------------------------------------------------
@@ -358,9 +266,7 @@ class CoupledLEGAU(LEGAU):
 
     @property
     def decoder_class(self):
-        if self.cfg.field_from_points:
-            return PointsDecoder
-        return ObservedDecoder if self.cfg.observed_planes and self.cfg.use_field else GaussianDecoder
+        return PointsDecoder if self.cfg.field_from_points else GaussianDecoder
 
     @property
     def nocs_head_class(self):
@@ -395,13 +301,8 @@ class CoupledLEGAU(LEGAU):
         return out, point_tokens
 
     def decoder_inputs(self, out, t, point_tokens, rows, field_grad_scale) -> tuple:
-        """As `LEGAU.decoder_inputs`; with field_from_points or observed_planes the decoder also reads the points at
-        their NOCS, and
-        extras hold "field_points" (xyz (B, N, 3), feats (B, N, 2C + 3)), what it wrote into its planes
-        (train._redecode passes them again)."""
-        if not (self.cfg.field_from_points or self.cfg.observed_planes):
-            return ()
-        xyz = out.nocs.detach() - 0.5  # where the points sit in the canonical frame: the NOCS, without its gradient
-        feats = torch.cat([point_tokens, t.point_feats, t.point_rgb], -1)  # (B, N, 2C + 3)
-        out.extras["field_points"] = (xyz, feats)
-        return ((xyz[rows], scale_grad(feats[rows], field_grad_scale)),)
+        """As `LEGAU.decoder_inputs`; with field_from_points the decoder reads the points at their NOCS as
+        ObservedPlanes does (the same extras "field_points")."""
+        if not self.cfg.field_from_points:
+            return super().decoder_inputs(out, t, point_tokens, rows, field_grad_scale)
+        return observed_points(out, t, point_tokens, rows, field_grad_scale)

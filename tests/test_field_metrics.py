@@ -4,8 +4,8 @@
 - evaluate.other_instances (the next instance of the category, none for a lonely one) and what eval reports for a
   category with one instance (none and a note, not an error);
 - field_bench.floor_points / grid_floors (the perfect fields) and template_offsets against loops;
-- variants.ObservedPlanes (Config.observed_planes): starts as the plain decoder, reads the points, and sends the trunk
-  only its factor;
+- model.ObservedPlanes (Config.observed_planes, on in the shipped model): starts as the decoder without it, reads the
+  points, and sends the trunk only its factor;
 - LossWeights.means_from_shape: the rendered terms stop reaching the means, the anchor still does.
 """
 
@@ -171,8 +171,8 @@ def test_observed_planes_start_as_the_plain_decoder_then_read_the_points_behind_
 def test_observed_planes_refuse_field_from_points():
     from legau_min.model import Config
 
-    with pytest.raises(ValueError, match="choose one"):
-        Config.tiny(observed_planes=True, field_from_points=True)
+    with pytest.raises(ValueError, match="set observed_planes=False"):
+        Config.tiny(field_from_points=True)  # observed_planes is on by default
 
 
 def test_bench_field_prints_the_floors_and_the_anchor_diagnosis(capsys):

@@ -247,7 +247,11 @@ def test_the_choice_rule_and_auto_read_what_tune_pose_records(tmp_path, capsys):
     torch.manual_seed(0)
     path = tmp_path / "conf.pt"
     save_checkpoint(
-        path, build_model(Config.tiny(feature_dim=16, nocs_confidence=True), image_encoder=_encoder()), step=0
+        # observed_planes off: its layers shift the random draws, and this seed's untrained NOCS then give RANSAC no
+        # inliers at all (the test is about the record, not about an untrained model's pose)
+        path,
+        build_model(Config.tiny(feature_dim=16, nocs_confidence=True, observed_planes=False), image_encoder=_encoder()),
+        step=0,  # fmt: skip
     )
     assert resolve_pose_from("auto", load_checkpoint(path)[0]) == "head"  # nothing recorded: the head
     assert tune_pose_main(["--checkpoint", str(path), "--data", "data_samples/legau_samples", "--write"]) == 0
@@ -295,7 +299,11 @@ def test_auto_reads_a_recorded_choice_other_than_the_head(tmp_path, capsys):
     torch.manual_seed(0)
     path = tmp_path / "conf.pt"
     save_checkpoint(
-        path, build_model(Config.tiny(feature_dim=16, nocs_confidence=True), image_encoder=_encoder()), step=0
+        # observed_planes off: its layers shift the random draws, and this seed's untrained NOCS then give RANSAC no
+        # inliers at all (the test is about the record, not about an untrained model's pose)
+        path,
+        build_model(Config.tiny(feature_dim=16, nocs_confidence=True, observed_planes=False), image_encoder=_encoder()),
+        step=0,  # fmt: skip
     )
     blob = read_checkpoint(path)
     blob[RECORD_KEY] = {"chosen": "nocs_weighted", "rule": "by hand", "chosen_on": "a test", "candidates": {}}

@@ -65,11 +65,13 @@ ARMS = {
     "nocs_confidence_default_weights": {"nocs_confidence": True},
     "pose_heads_three_nocs_confidence": {"pose_heads": "three", "nocs_confidence": True},
 }
+SHIPPED = ("plain", "observed_planes")
+"""Arms of the model that ships (model.LEGAU): the template before the observed planes, and with them (recorded
+while they were a variant, before they moved into model.py)."""
 STUDY_WEIGHTS = ("pose_heads_three", "nocs_confidence", "pose_heads_three_nocs_confidence")
 """Arms trained with the front-pose study's LossWeights(pose_length=0.2, rotation_form="angle"), held in the arm."""
 VARIANT_NAMES = ("self.second", "def correct", "self.from_field", "field_mix", "read_centres", "FIELD_READ",
-                 "points_context", "project_to_planes", "nocs_first", "field_points", "NOCSConfidence",
-                 "ObservedPlanes", "self.observed ",
+                 "points_context", "nocs_first", "NOCSConfidence",
                  "self.nocs_confidence", "out_R", "out_t", "out_s", 'pose_heads == "three"')  # fmt: skip
 """What model.py held of the variants (PoseHead's own `from_points`, MLP(P), is not one of them)."""
 
@@ -95,7 +97,10 @@ def _checksums(model):
 
 
 def _config(d: dict) -> Config:
-    return Config(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()})
+    """The recorded Config; a switch added after the recording takes the value it had then (ADDED_SWITCHES)."""
+    from legau_min.checkpoints import ADDED_SWITCHES
+
+    return Config(**{**ADDED_SWITCHES, **{k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}})
 
 
 def fingerprint(cfg: Config, tc, data) -> dict:
@@ -113,10 +118,10 @@ def fingerprint(cfg: Config, tc, data) -> dict:
 
 def _recipe(stored: dict, arm: dict | None = None):
     """The TrainConfig of the recording; an arm's own "weights" (the front-pose study's) replace the file's."""
-    from legau_min.losses import LossWeights
+    from legau_min.losses import ADDED_WEIGHTS, LossWeights
     from legau_min.train import TrainConfig
 
-    weights = (arm or {}).get("weights", stored["weights"])
+    weights = {**ADDED_WEIGHTS, **(arm or {}).get("weights", stored["weights"])}  # added later: the value it had then
     return TrainConfig(**stored["train_config"], data=str(ROOT / stored["data"]), weights=LossWeights(**weights))
 
 
@@ -146,9 +151,10 @@ def test_each_variant_trains_as_it_did_inside_model_py(arm, recorded):
     stored, _, data = recorded
     want = stored["arms"][arm]
     cfg = _config(want["config"])
-    assert [s for s, on in VARIANT_SWITCHES.items() if getattr(cfg, s) == on] == list(ARMS[arm])
+    switches = [] if arm in SHIPPED else list(ARMS[arm])
+    assert [s for s, on in VARIANT_SWITCHES.items() if getattr(cfg, s) == on] == switches
     got = fingerprint(cfg, _recipe(stored, want), data)
-    assert got["class"] is (LEGAU if arm == "plain" else CoupledLEGAU)
+    assert got["class"] is (LEGAU if arm in SHIPPED else CoupledLEGAU)
     assert got["keys"] == want["keys"]  # an old checkpoint's keys, in their order
     assert got["init"] == want["init"], [k for k, a, b in zip(want["keys"], got["init"], want["init"]) if a != b]
     # the training itself to float rounding: the matrix kernels' last bits differ between CPUs (AVX2, AVX-512), so
@@ -174,8 +180,9 @@ def test_build_model_picks_the_class_and_legau_refuses_a_variant():
         (dict(nocs_second_pass=True), ["nocs_second_pass"], C, (G, SecondPassNOCSHead, P)),
         (dict(use_field=False, nocs_second_pass=True), ["nocs_second_pass"], C, (None, SecondPassNOCSHead, P)),
         (dict(pose_reads_field=True), ["pose_reads_field"], C, (G, N, FieldPoseHead)),
-        (dict(field_from_points=True), ["field_from_points"], C, (PointsDecoder, N, P)),
-        (dict(nocs_from_field=True, pose_reads_field=True, field_from_points=True),
+        (dict(observed_planes=False), [], LEGAU, (G, N, P)),
+        (dict(field_from_points=True, observed_planes=False), ["field_from_points"], C, (PointsDecoder, N, P)),
+        (dict(nocs_from_field=True, pose_reads_field=True, field_from_points=True, observed_planes=False),
          ["nocs_from_field", "pose_reads_field", "field_from_points"], C, (PointsDecoder, SecondPassNOCSHead, FieldPoseHead)),
         (dict(pose_heads="three"), ["pose_heads"], C, (G, N, T)),
         (dict(nocs_confidence=True), ["nocs_confidence"], C, (G, N, P)),
@@ -204,14 +211,15 @@ def test_build_model_picks_the_class_and_legau_refuses_a_variant():
 def test_the_plain_model_has_none_of_the_variant_parts():
     m = build(make_cfg())
     names = [n for n, _ in m.named_modules()] + list(m.state_dict()) + [n for n, _ in m.named_buffers()]
-    for part in ("second", "from_field", "field_mix", "read_centres", "points_context", "observed"):
+    for part in ("second", "from_field", "field_mix", "read_centres", "points_context"):
         assert not [n for n in names if part in n.split(".")], part
     assert not hasattr(m.gaussians, "from_points") and not hasattr(m.nocs_head, "correct")
     assert not hasattr(m.pose_head, "FIELD_READ") and not hasattr(m, "nocs_confidence")
     assert not [n for n in names if n.split(".")[-1] in ("out_R", "out_t", "out_s")]
     assert m(make_batch(2)).nocs_log_b is None  # the field stays, for estimators.py and train.py
     assert list(inspect.signature(PoseHead.forward).parameters) == ["self", "tokens", "interp", "nocs", "points"]
-    assert list(inspect.signature(GaussianDecoder.forward).parameters) == ["self", "plane_tokens", "base_colour"]
+    assert list(inspect.signature(GaussianDecoder.forward).parameters) == ["self", "plane_tokens", "base_colour",
+                                                                           "points"]  # fmt: skip
     src = (ROOT / "legau_min" / "model.py").read_text()
     assert not [w for w in VARIANT_NAMES if w in src], [w for w in VARIANT_NAMES if w in src]
 
@@ -236,7 +244,7 @@ def test_with_every_switch_off_the_coupled_model_computes_what_legau_does():
               "scales", "opacities", "colors", "features"):  # fmt: skip
         assert torch.equal(getattr(o0, k), getattr(o1, k)), k
     assert o0.nocs_log_b is None and o1.nocs_log_b is None
-    assert o0.extras.keys() == o1.extras.keys() == {"base_colour"}
+    assert o0.extras.keys() == o1.extras.keys() == {"base_colour", "field_points"}  # observed_planes, on
     for (n, p), (_, q) in zip(m0.named_parameters(), m1.named_parameters()):
         assert (p.grad is None) == (q.grad is None) and (p.grad is None or torch.equal(p.grad, q.grad)), n
 
@@ -246,7 +254,7 @@ def test_a_variant_checkpoint_loads_as_its_variant(tmp_path):
 
     b = make_batch(2)
     for name, on in VARIANT_SWITCHES.items():
-        m = build(make_cfg(**{name: on}), seed=1)
+        m = build(make_cfg(**{name: on, **({"observed_planes": False} if name == "field_from_points" else {})}), seed=1)
         for p in m.parameters():  # off the zero-initialised last layers, so the variant's path shows in the outputs
             if p.requires_grad:
                 p.data.add_(0.01 * torch.randn_like(p))
@@ -266,7 +274,7 @@ def test_a_variant_checkpoint_loads_as_its_variant(tmp_path):
 @pytest.mark.parametrize(
     "kw",
     [dict(nocs_from_field=True), dict(pose_reads_field=True), dict(nocs_second_pass=True),
-     dict(use_field=False, nocs_second_pass=True), dict(field_from_points=True), dict(pose_heads="three"),
+     dict(use_field=False, nocs_second_pass=True), dict(field_from_points=True, observed_planes=False), dict(pose_heads="three"),
      dict(pose_reads_field=True, pose_heads="three")],
 )  # fmt: skip
 def test_variants_build_and_backpropagate(kw):
@@ -344,7 +352,7 @@ def test_field_from_points_writes_the_points_where_their_nocs_says():
     convolution: rebuilt by hand from the output's field_points (the NOCS minus 0.5 and the points' features), the
     Gaussians come out the same, and other point features give other Gaussians."""
     b = make_batch(2)
-    m = build(make_cfg(field_from_points=True), seed=5)
+    m = build(make_cfg(field_from_points=True, observed_planes=False), seed=5)
     with torch.no_grad():
         out = m(b)
         xyz, feats = out.extras["field_points"]
@@ -397,7 +405,8 @@ def _write():
     data_rel = "data_samples/legau_samples"
     data = TrainData(ROOT / data_rel, "train", enc, pca, cache=False)
     tc = TrainConfig(config="tiny", data=str(ROOT / data_rel), steps=3, batch_size=2, render_objects=1,
-                     field_samples=2, weights=LossWeights(), progress=False, threads=1)  # fmt: skip
+                     field_samples=2, weights=LossWeights(means_without_colour=False), progress=False,
+                     threads=1)  # fmt: skip
     tc_d = asdict(tc)
     weights = tc_d.pop("weights")
     for k in ("model", "out", "data"):
@@ -407,7 +416,8 @@ def _write():
            "weights": weights, "arms": {}}  # fmt: skip
     study = LossWeights(pose_length=0.2, rotation_form="angle")  # the front-pose study's recipe
     for name, kw in ARMS.items():
-        cfg = Config.tiny(**{"feature_dim": pca.out_dim, "pose_heads": "one", "nocs_confidence": False, **kw})
+        cfg = Config.tiny(**{"feature_dim": pca.out_dim, "pose_heads": "one", "nocs_confidence": False,
+                             "observed_planes": False, **kw})  # fmt: skip
         own = name in STUDY_WEIGHTS
         fp = fingerprint(cfg, replace(tc, weights=study) if own else tc, data)
         fp.pop("class")
