@@ -14,13 +14,14 @@ pose (R, t) and size of the object, and a field of feature Gaussians in the cano
     4. text embedding   (sec. 3.4)     the category prompt's sentence embedding, as tokens or as AdaLN
     5. field embedding  (sec. 3.4)     learnable triplane xy, xz, yz of R x R texels, each texel a token
     6. backbone         (sec. 3.5)     L alternating blocks: global attention, local attention, text step, MLP
-    7. Gaussian decoder (sec. 3.6)     planes upsampled 8 -> 16, sampled at K = 16^3 grid centres, MLP to attributes
+    7. Gaussian decoder (sec. 3.6)     planes upsampled 8 -> 16, plus the observed points' own planes (ObservedPlanes),
+                                       sampled at K = 16^3 grid centres, MLP to attributes
     8. NOCS and pose heads (sec. 3.7)  NOCS per point; rotation (6D), translation and size from pooled features
     9. LEGAU                           the module that wires 3-8 together
     10. input checks                   check_batch: what a batch must hold, each mistake named
 
-Variants that a study tried and rejected (couplings of the field to pose, two ways of writing the observed points
-into the planes, the paper's three pose MLPs, a per-point NOCS confidence) are not here: they are subclasses in variants.py, whose
+Variants that a study tried and rejected (couplings of the field to pose, an earlier way of writing the observed
+points into the planes, the paper's three pose MLPs, a per-point NOCS confidence) are not here: they are subclasses in variants.py, whose
 `build_model(cfg)` builds any Config; only their switches stay in Config, off, so that checkpoints can name them.
 
 References: LEGAU (the paper); VGGT (alternating attention, qk-norm, LayerScale);
@@ -42,7 +43,9 @@ Choices the paper leaves open, decided here (each is repeated where it is implem
   each attention), to keep the step cheap on a CPU.
 - Gaussian decoder: the refined planes are upsampled (`PlaneUpsample`, x `plane_upsample` = 2) before eq. 2 reads
   them at a 16^3 grid, since one token per eighth of the cube cannot hold an object's shape; training adds a 3D
-  target from the mesh (losses.shape_losses). Opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
+  target from the mesh (losses.shape_losses); the observed points, placed at their predicted NOCS, are scattered
+  into planes of their own (`ObservedPlanes`, after ConvONet), added to the decoded ones, so that the field reads
+  this instance and not only its category's average (data_samples/results/field.md). Opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
   residuals around the observed points' mean colour (`colour_from_points`); each point's image feature is extended
   by its pixel's colour (`point_rgb`). Without the first two, short runs faded to an empty field and every field
   was one dark grey (data_samples/results/loss_balance.md).
@@ -153,8 +156,9 @@ class Config:
         """The paper's dimensions (section 4): L = 12, width 256, planes 3 x 32 x 32 x 32, K = 131,072.
 
         K is a regular 64 x 32 x 64 grid (x, y, z) of the canonical cube (the paper says "uniformly sampled grid
-        centres" without the layout); the decoder reads the refined planes alone (no `ObservedPlanes`). M = 32*32 = 1024 local tokens = N, so every point is a token. The text
-        step is the paper's cross-attention to one token. Constructible and countable; not meant for a CPU.
+        centres" without the layout); the decoder reads the refined planes alone (no `ObservedPlanes`). M = 32*32 =
+        1024 local tokens = N, so every point is a token. The text step is the paper's cross-attention to one token.
+        Constructible and countable; not meant for a CPU.
         """
         d = dict(width=256, n_heads=8, n_blocks=12, mlp_ratio=4.0, pointnet_hidden=(128, 128), plane_res=32)
         d.update(plane_channels=32, plane_upsample=1, gaussian_grid=(64, 32, 64), text_mode="cross1")
@@ -676,13 +680,12 @@ class GaussianDecoder(nn.Module):
     - mu_k is the grid centre plus a bounded offset (not a free position), each attribute goes through a bounded
       activation, and the colour is a residual around the observed points' mean colour (the paper leaves the
       activations open).
-    Training also gives the field a 3D target from the mesh (losses.shape_losses): the paper supervises it by
-    rendering alone. What it returns:
-
     - The observation (Config.observed_planes, `ObservedPlanes`): the observed points, placed at their predicted
       NOCS, are scattered into three planes of their own, refined by a small U-Net and added to the decoded planes,
       so the field reads this instance and not only the category's average (the paper's planes are learned tokens
       refined by attention alone).
+    Training also gives the field a 3D target from the mesh (losses.shape_losses): the paper supervises it by
+    rendering alone. What it returns:
 
     forward(plane_tokens: (B, 3, R, R, C), base_colour, points) = attributes(planes(plane_tokens) [+ observed(*points)],
     base_colour), a dict of (B, K, .) tensors:
