@@ -20,10 +20,10 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
     coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
     observed, observed_anchored, anchored, means_no_colour, observed_no_colour, template
                   the field of this object (data_samples/results/field.md): the observed points in the planes
-                  (observed_planes, a variant), the means learning from the 3D terms alone (means_from_shape), both,
-                  the means free of the colour terms only (means_without_colour, shipped since: `full`), observed
-                  with that, and the recipe before it (`template`); the first three with means_without_colour off,
-                  as they were screened
+                  (observed_planes), the means learning from the 3D terms alone (means_from_shape), both, the
+                  means free of the colour terms only (means_without_colour), observed with that (the shipped
+                  recipe since: `full`), and the recipe before it (`template`); each arm sets both switches as it
+                  was screened
     nocs_pose     `full`'s checkpoints, pose by NOCS + RANSAC Umeyama instead of the pose head
     <arm>_refineN `<arm>`'s checkpoints, head pose refined for N steps through the field (refine.py)
 
@@ -119,14 +119,17 @@ ARMS = {
     ),  # fmt: skip
     "anchored": Arm(
         "the means learn from the 3D terms alone (no rendered gradient)",
+        model={"observed_planes": False},
         weights={"means_from_shape": True, "means_without_colour": False},
     ),  # fmt: skip
     "means_no_colour": Arm(
-        "the colour terms do not move the means; depth and silhouette still do (a second splat): shipped since",
+        "the colour terms do not move the means; depth and silhouette still do (a second splat)",
+        model={"observed_planes": False},
         weights={"means_without_colour": True},
     ),  # fmt: skip
     "template": Arm(
-        "the recipe before means_without_colour: every rendered term moves the means (one splat)",
+        "the recipe before version 4 of the field: no observed planes, every rendered term moves the means",
+        model={"observed_planes": False},
         weights={"means_without_colour": False},
     ),  # fmt: skip
     "observed_no_colour": Arm(
