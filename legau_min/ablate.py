@@ -62,6 +62,7 @@ from .categories import CATEGORY_NAMES
 from .errors import ArgumentParser, BadInput, MissingFile, check_int
 from .files import atomic_write
 from .metrics import vus_scores
+from .model import FIELD_CONFIG
 
 # --------------------------------------------------------------------------------------------------
 # 1. Arms
@@ -753,11 +754,6 @@ TRAJECTORY_FREE = ("out", "threads", "val_every", "val_samples", "log_every", "c
 """TrainConfig fields that cannot change the weights a run ends with (every random choice of step s comes from
 [seed, s]; validation reads no training state); `--adopt` ignores them."""
 FIELD_ONLY = ("render_objects", "render_views", "field_samples")
-FIELD_CONFIG = ("plane_channels", "plane_upsample", "gaussian_grid", "semantic_features", "decoder_hidden",
-                "field_from_points", "offset_cells", "scale_range", "init_opacity", "opacity_gain", "colour_from_points",
-                "nocs_from_field", "pose_reads_field", "observed_planes", "observed_channels")  # fmt: skip
-"""Config fields that only the field (the learnable planes, the Gaussian decoder) reads: a no-field model has
-no module they shape."""
 """TrainConfig fields (with the field terms' LossWeights) that a model without a field never reads."""
 
 

@@ -18,7 +18,7 @@ from .distributed import strip_module_prefix
 from .encoder import ConvEncoder, EncoderConfig, freeze
 from .errors import BadFile, BadInput
 from .files import atomic_write, read_tagged
-from .model import LEGAU, Config
+from .model import FIELD_CONFIG, LEGAU, Config
 from .variants import build_model
 
 CKPT_FORMAT = "legau_min.checkpoint"
@@ -98,14 +98,17 @@ def read_checkpoint(path) -> dict:
 def load_checkpoint(path, expect_config: Config | None = None) -> tuple[LEGAU, dict]:
     """Build the model a checkpoint describes and load its weights -> (model in eval mode, the raw dict).
 
-    expect_config: if given, every field must match the file's config, else a ValueError lists the fields
-    that differ (e.g. resuming a `tiny` run with `--config small`).
+    expect_config: if given, every field must match the file's config, else a BadInput lists the fields that
+    differ (e.g. resuming a `tiny` run with `--config small`). When neither has a field (use_field False), the
+    fields only the field reads (model.FIELD_CONFIG) are not compared: they build no module there, and a default
+    that changed since (observed_planes) must not stop a no-field run from resuming.
     """
     blob = read_checkpoint(path)
     cfg = config_from_dict(Config, blob["model_config"], "model config", path)
     if expect_config is not None:
         mine, theirs = asdict(expect_config), asdict(cfg)
-        diff = [k for k in mine if k != "mean_sizes" and _norm(mine[k]) != _norm(theirs[k])]
+        skip = {"mean_sizes", *(FIELD_CONFIG if not (mine["use_field"] or theirs["use_field"]) else ())}
+        diff = [k for k in mine if k not in skip and _norm(mine[k]) != _norm(theirs[k])]
         if diff:
             detail = ", ".join(f"{k}: file {theirs[k]!r} vs requested {mine[k]!r}" for k in diff)
             raise BadInput(f"{path} was trained with another model config ({detail}); use a new --out")

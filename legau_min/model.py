@@ -199,6 +199,13 @@ class Config:
             )
 
 
+FIELD_CONFIG = ("plane_channels", "plane_upsample", "gaussian_grid", "semantic_features", "decoder_hidden",
+                "field_from_points", "offset_cells", "scale_range", "init_opacity", "opacity_gain", "colour_from_points",
+                "nocs_from_field", "pose_reads_field", "observed_planes", "observed_channels")  # fmt: skip
+"""Config fields that only the field (the learnable planes, the Gaussian decoder) reads: a model with
+use_field=False has no module they shape, so two no-field configs that differ only here build the same network."""
+
+
 VARIANT_SWITCHES = {"nocs_from_field": True, "nocs_second_pass": True, "pose_reads_field": True,
                     "field_from_points": True, "pose_heads": "three", "nocs_confidence": True}  # fmt: skip
 """Config switches of the rejected variants, each with the value that turns it on: LEGAU refuses them,

@@ -20,8 +20,9 @@ The val metrics are eval's on the whole val split (576 samples of 48 held-out sh
 the runs' own validations during training (240 of those samples every 500 steps). The chosen length is, per arm,
 the shortest N at which doubling the length gains less than 1.5 points of val 5deg2cm (GAIN), or the longest
 planned length (MAX_LENGTH) if none does; both checkpoints ship at one length, so `chosen` is the larger of the
-two arms' choices. While a length it needs is missing, an arm's choice is null. One seed per length: two seeds of
-one recipe differ by about 2 points, so a gain near 1.5 points is a coin toss; the page says so.
+two arms' choices (MAX_LENGTH once either arm chose it). While a length it needs is missing, an arm's choice is
+null. One seed per length: two seeds of one recipe differ by about 2 points, so a gain near 1.5 points is a coin
+toss; the page says so.
 """
 
 from __future__ import annotations
@@ -74,8 +75,8 @@ def run_checkpoint(folder: Path) -> Path:
 def read_run(folder: Path, arm: str, n: int) -> dict:
     """One run's val metrics, its training-time val curve, its wall time and recipe, after checking that its
     checkpoint ran N steps of the arm's model."""
-    from .ablate import FIELD_CONFIG
     from .checkpoints import ADDED_SWITCHES, read_checkpoint
+    from .model import FIELD_CONFIG
 
     ckpt = run_checkpoint(folder)
     blob = read_checkpoint(ckpt)
@@ -125,6 +126,15 @@ def choose(scores: dict[int, float]) -> int | None:
     return None
 
 
+def combine(per_arm: dict[str, int | None]) -> int | None:
+    """The study's length from the arms' choices (`choose`'s): the larger, since both checkpoints ship at one
+    length. MAX_LENGTH as soon as one arm chose it, whatever the other's pending runs give (nothing is larger);
+    otherwise None while an arm's choice is pending."""
+    if MAX_LENGTH in per_arm.values():
+        return MAX_LENGTH
+    return None if None in per_arm.values() or not per_arm else max(per_arm.values())
+
+
 def summarize(runs: Path) -> dict:
     """Read every run of RUNS and choose the length (see the module docstring)."""
     found = find_runs(runs)
@@ -142,7 +152,7 @@ def summarize(runs: Path) -> dict:
                 raise BadInput(f"{key[0]}_{key[1]} and {first[0][0]}_{first[0][1]} differ in {', '.join(diff)}: "
                                "one recipe per study")  # fmt: skip
     per_arm = {arm: choose({n: r["val"]["5deg2cm"] for n, r in by_n.items()}) for arm, by_n in table.items() if by_n}
-    chosen = None if None in per_arm.values() or not per_arm else max(per_arm.values())
+    chosen = combine(per_arm)
     return {
         "runs": {arm: {str(n): r["val"] for n, r in by_n.items()} for arm, by_n in table.items()},
         "chosen": chosen,
@@ -190,6 +200,8 @@ def format_page(s: dict) -> str:
                          f"{v['trans_cm_mean']:.2f} | {'-' if t is None else f'{t / 60:.0f} min'} |")  # fmt: skip
     choice = ", ".join(f"{arm}: {'pending' if c is None else f'{c:,}'}" for arm, c in s["chosen_per_arm"].items())
     chosen = "pending (a length it needs is not trained yet)" if s["chosen"] is None else f"{s['chosen']:,} steps"
+    if s["chosen"] is not None and None in s["chosen_per_arm"].values():
+        chosen += " (the longest planned: the other arm's pending runs cannot make it longer)"
     return "\n".join(lines) + f"\n\nRule: {s['rule']}. Per arm: {choice}. **Chosen: {chosen}.**\n"
 
 

@@ -41,6 +41,17 @@ def test_choose_the_shortest_length_whose_doubling_gains_under_the_bar(scores, w
     assert ss.choose(scores) == want
 
 
+@pytest.mark.parametrize("per_arm, want", [
+    ({"full": 5000, "no_field": 10000}, 10000),  # both checkpoints ship at one length: the larger
+    ({"full": None, "no_field": 10000}, None),  # full's pending runs may choose 20,000
+    ({"full": None, "no_field": 20000}, 20000),  # nothing is longer than the longest planned
+    ({"full": 20000}, 20000),
+    ({}, None),
+])  # fmt: skip
+def test_the_study_takes_the_larger_arm_and_stops_waiting_at_the_longest(per_arm, want):
+    assert ss.combine(per_arm) == want
+
+
 def _run(
     root, arm, n, model, step=None, steps=None, use_field_model=None, lr=1e-3, adopted=False, score=0.5, weights=None
 ):

@@ -246,6 +246,30 @@ def test_resume_is_exact_and_ctrl_c_saves(tmp_path, enc, data):
     assert (tmp_path / "b" / "curves.png").exists()
 
 
+def test_a_no_field_run_resumes_whatever_the_field_only_settings_say(tmp_path, enc, data):
+    """A no-field run started when observed_planes defaulted to off resumes under today's default (on) to the
+    weights of the uninterrupted run: the fields only the field reads build nothing without it. With the field the
+    same difference is refused, naming the field."""
+    no_field = {"use_field": False}
+    a = train(tiny_tc(tmp_path / "a", model=no_field), data=data, log=lambda *_: None)
+
+    def stop_at_2(step, res):
+        if step == 2:
+            raise KeyboardInterrupt
+
+    old = {"use_field": False, "observed_planes": False, "observed_channels": 8}
+    train(tiny_tc(tmp_path / "b", model=old), data=data, callback=stop_at_2, log=lambda *_: None)
+    c = train(tiny_tc(tmp_path / "b", model=no_field), resume=True, data=data, log=lambda *_: None)
+    assert c["step"] == 4
+    sa, sc = a["model"].state_dict(), c["model"].state_dict()
+    assert sa.keys() == sc.keys() and all(torch.equal(sa[k], sc[k]) for k in sa)
+    # with the field, observed_planes builds a module: another value is another model
+    field = LEGAU(Config.tiny(feature_dim=16), image_encoder=enc[0])
+    save_checkpoint(tmp_path / "f.pt", field, step=1)
+    with pytest.raises(ValueError, match="observed_planes: file True vs requested False"):
+        load_checkpoint(tmp_path / "f.pt", expect_config=Config.tiny(feature_dim=16, observed_planes=False))
+
+
 def test_checkpoint_round_trip_and_errors(tmp_path, enc):
     torch.manual_seed(1)
     model = LEGAU(Config.tiny(feature_dim=16), image_encoder=enc[0])
