@@ -218,7 +218,9 @@ def plot(s: dict, path: Path) -> None:
         for n, curve in s["curves"].get(arm, {}).items():
             if curve:
                 x, y = zip(*curve)
-                ax.plot(x, [100 * v for v in y], style, color=colours[int(n)], label=f"{arm}, {int(n):,} steps")
+                mark = "o" if len(x) == 1 else None  # a run validated only at its end: one point
+                label = f"{arm}, {int(n):,} steps"
+                ax.plot(x, [100 * v for v in y], style, marker=mark, color=colours[int(n)], label=label)
     ax.set_xlabel("step")
     ax.set_ylabel("val 5deg2cm (%), 240 samples")
     ax.grid(alpha=0.3)
