@@ -759,7 +759,9 @@ FIELD_ONLY = ("render_objects", "render_views", "field_samples")
 
 def adopt_differences(blob_tc: dict, settings: dict) -> list[str]:
     """The recipe differences between a finished checkpoint's TrainConfig (as saved) and a train job's settings,
-    ignoring TRAJECTORY_FREE, and for a no-field job FIELD_ONLY and the field terms' weights; [] = the same run."""
+    ignoring TRAJECTORY_FREE, and for a no-field job FIELD_ONLY and the field terms' weights; [] = the same run.
+    The model overrides are not compared as written (`{"observed_planes": true}` and `{}` build one model now that
+    it is the default): `model_differences` compares the Config they build."""
     from dataclasses import asdict
 
     from .losses import ADDED_WEIGHTS, FIELD_TERMS, FIELD_WEIGHTS, LossWeights
@@ -772,7 +774,7 @@ def adopt_differences(blob_tc: dict, settings: dict) -> list[str]:
     field_w = {*FIELD_WEIGHTS, *FIELD_TERMS}
     diffs = []
     for k, v in want.items():
-        if k in TRAJECTORY_FREE or (no_field and k in FIELD_ONLY):
+        if k in TRAJECTORY_FREE or k == "model" or (no_field and k in FIELD_ONLY):
             continue
         theirs = blob_tc.get(k)
         if k == "weights":

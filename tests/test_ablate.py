@@ -259,8 +259,13 @@ def test_adopt_scores_a_run_trained_with_the_jobs_recipe_and_refuses_another(tin
     with pytest.raises(BadInput, match="stopped at step 3, the study runs 4"):
         main([*steps4, "--adopt", f"full/seed0={ext / 'last.pt'}"])
     coupled = [x if x != "full" else "nocs_from_field" for x in argv]
-    with pytest.raises(BadInput, match=r"trained with another recipe \(model: \{\} vs \{'nocs_from_field': True\}"):
+    with pytest.raises(BadInput, match=r"trained with another recipe \(model.nocs_from_field: False vs True"):
         main([*coupled, "--out", str(tmp_path / "o2"), "--adopt", f"nocs_from_field/seed0={ext / 'last.pt'}"])
+    # the model's overrides count as the model they build: today's default spelled out is the same recipe
+    ext2 = tmp_path / "ext2"
+    train(TrainConfig(config="tiny", data=str(tiny_data), out=str(ext2), steps=3, batch_size=16, seed=0,
+                      model={"observed_planes": True}, val_samples=2, progress=False), log=lambda m: None)  # fmt: skip
+    assert main([*argv, "--out", str(tmp_path / "o3"), "--adopt", f"full/seed0={ext2 / 'last.pt'}"]) == 0
     assert main([*argv, "--adopt", f"full/seed0={ext / 'last.pt'}"]) == 0
     run = out / "runs" / "full" / "seed0"
     assert "step" not in (run / "train.out").read_text() if (run / "train.out").exists() else True  # not retrained
