@@ -18,6 +18,8 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
                   attention, no decoder run, no field losses (full - tokens_only: what the field's losses add;
                   tokens_only - no_field: what 192 more learned tokens add)
     coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
+    no_field_2x   no_field trained for twice --steps, with its own schedule: the full arm's wall time at most
+                  (equal wall-clock; a field step costs about 2.2 no-field steps)
     observed, observed_anchored, anchored, means_no_colour, observed_no_colour, template
                   the field of this object (data_samples/results/field.md): the observed points in the planes
                   (observed_planes), the means learning from the 3D terms alone (means_from_shape), both, the
@@ -75,6 +77,7 @@ class Arm:
     model: dict = field(default_factory=dict)  # Config overrides of the `small` preset
     train: dict = field(default_factory=dict)  # TrainConfig overrides
     weights: dict = field(default_factory=dict)  # LossWeights overrides
+    steps_factor: int = 1  # trained for this many times the study's --steps (with its own schedule to zero)
 
 
 ARMS = {
@@ -94,6 +97,13 @@ ARMS = {
     "coupled": Arm(
         "both trunk factors 0.1 (the field's gradient 10x stronger in the trunk)",
         weights={"render_to_trunk": 0.1, "shape_to_trunk": 0.1},
+    ),  # fmt: skip
+    # equal wall-clock: a no-field step costs less than half a field step (2.2x, step_cost.md), so no_field trained
+    # for twice the steps has at most the full arm's training time (the comparison leans towards full)
+    "no_field_2x": Arm(
+        "no_field trained for twice the steps (its own schedule): at most full's wall time",
+        model={"use_field": False},
+        steps_factor=2,
     ),  # fmt: skip
     # couplings of the field to pose (issue: does the field help pose?); the three model switches build the
     # rejected variants of variants.py (train builds every arm's model with variants.build_model)
@@ -153,7 +163,7 @@ ARMS = {
 DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN
 MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 3 seeds for these
 FRONTS = ("camera", "laptop", "mug (handle visible)")  # categories (and the mug group) whose front matters
-METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm")  # the pose metrics of the tables, eval's keys
+METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm", "VUS@5deg2cm")  # the pose metrics of the tables, eval's keys
 FIELD_METRICS = ("silhouette_iou", "psnr_masked", "psnr_flat_oracle", "chamfer_l1", "chamfer_l1_medoid")
 DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0), "IoU75": None, "VUS@5deg2cm": (5.0, 2.0, "vus")}
 """The metrics of the differences: (degrees, centimetres) a success threshold, None IoU75, (a, b, "vus") a sample's
@@ -174,7 +184,10 @@ PAPER_TABLE2 = {
 def arm_spec(name: str) -> dict:
     """{"kind": "train" | "derived", ...} for an arm name; an unknown name is a BadInput listing the known ones."""
     if name in ARMS:
-        return {"kind": "train", "arm": name, **asdict(ARMS[name])}
+        spec = {"kind": "train", "arm": name, **asdict(ARMS[name])}
+        if spec["steps_factor"] == 1:
+            del spec["steps_factor"]  # the job.json files of studies before the factor existed stay valid
+        return spec
     m = re.fullmatch(r"(\w+?)_refine(\d+)", name)
     if name in DERIVED or (m and m.group(1) in ARMS):
         base, pose_from, refine = DERIVED[name] if name in DERIVED else (m.group(1), "head", int(m.group(2)))
@@ -194,7 +207,10 @@ def job_settings(spec: dict, seed: int, study: dict) -> dict:
     """What a run folder's job.json records: everything that must match for --resume to reuse the run."""
     keys = ("config", "data", "steps", "batch_size", "val_samples") if spec["kind"] == "train" else ()
     split = {"split": study["split"]} if study.get("split", "test") != "test" else {}  # old job.json files: test
-    return {**spec, "seed": seed, "test_data": study["test_data"], **split, **{k: study[k] for k in keys}}
+    settings = {**spec, "seed": seed, "test_data": study["test_data"], **split, **{k: study[k] for k in keys}}
+    if "steps" in settings:
+        settings["steps"] *= spec.get("steps_factor", 1)
+    return settings
 
 
 def _tee(path: Path):
@@ -465,7 +481,9 @@ def summarise(study: dict, runs: Path) -> dict:
                 cat_mean[c][k], cat_std[c][k] = _mean_std([r["per_category"][c][k] for r in runs_])
         groups = {g: {m: _mean_std([group_rate(x, m, g) for x in samples[name]]) for m in DELTA_METRICS}
                   for g in GROUPS}  # fmt: skip
-        arms[name] = {"doc": _doc(name), "seeds": per_seed, "mean": mean, "std": std,
+        spec = arm_spec(name)
+        steps = study["steps"] * ARMS[spec.get("base", name)].steps_factor
+        arms[name] = {"doc": _doc(name), "steps": steps, "seeds": per_seed, "mean": mean, "std": std,
                       "per_category_mean": cat_mean, "per_category_std": cat_std,
                       "groups": {g: {m: v[0] for m, v in d.items()} for g, d in groups.items()},
                       "groups_std": {g: {m: v[1] for m, v in d.items()} for g, d in groups.items()}}  # fmt: skip
@@ -518,8 +536,8 @@ def format_markdown(summary: dict) -> str:
              f"{c['n_test']} {c.get('split', 'test')} samples of {c['test_data']}", "",
              "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step (training) and wall (train "
              "and score) are the median run's.",
-             "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | camera | laptop | mug (handle visible) "
-             "| silhouette IoU | PSNR (dB) | s/step | wall (min) |", "|" + "---|" * 13]  # fmt: skip
+             "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | VUS@5deg2cm | camera | laptop "
+             "| mug (handle visible) | silhouette IoU | PSNR (dB) | s/step | wall (min) |", "|" + "---|" * 14]  # fmt: skip
     for name, a in arms.items():
         m, s, cm, cs = a["mean"], a["std"], a["per_category_mean"], a["per_category_std"]
         fronts = [_pm(cm[g], cs[g], "10deg5cm") if g in cm else "" for g in FRONTS]
@@ -527,8 +545,10 @@ def format_markdown(summary: dict) -> str:
         psnr = "" if math.isnan(m.get("psnr_masked", float("nan"))) else f"{m['psnr_masked']:.2f}"
         step = f"{m['step_s_median']:.2f}" if "step_s_median" in m else ""
         wall = f"{m['wall_s_median'] / 60:.1f}" if "wall_s_median" in m else ""
-        lines.append(f"| {name} | {len(a['seeds'])} | {_pm(m, s, '10deg5cm')} | {_pm(m, s, '5deg2cm')} | "
-                     f"{_pm(m, s, 'IoU75')} | {_pm(m, s, 'VUS@10deg5cm')} | {' | '.join(fronts)} | {sil} | {psnr} | "
+        label = name if a.get("steps", c["steps"]) == c["steps"] else f"{name} ({a['steps']:,} steps)"
+        lines.append(f"| {label} | {len(a['seeds'])} | {_pm(m, s, '10deg5cm')} | {_pm(m, s, '5deg2cm')} | "
+                     f"{_pm(m, s, 'IoU75')} | {_pm(m, s, 'VUS@10deg5cm')} | {_pm(m, s, 'VUS@5deg2cm')} | "
+                     f"{' | '.join(fronts)} | {sil} | {psnr} | "
                      f"{step} | {wall} |")  # fmt: skip
     if any("groups" in a for a in arms.values()):
         lines += ["", "5deg2cm per group (mean ± std over seeds, percent; each group's mean over its categories):", "",
@@ -584,7 +604,7 @@ def plot_summary(summary: dict, path) -> None:
     arms = list(summary["arms"])
     panels = [("overall", k) for k in METRICS] + [(g, "10deg5cm") for g in FRONTS]
     fig = Figure(figsize=(18, 8.5), dpi=80, layout="constrained")
-    axes = fig.subplots(3, 4).ravel()  # 7 panels of scores, then one of differences per DELTA_METRICS
+    axes = fig.subplots(3, 4).ravel()  # 8 panels of scores, then one of differences per DELTA_METRICS
     x = np.arange(len(arms))
     for ax, (where, k) in zip(axes, panels, strict=False):
         for j, name in enumerate(arms):

@@ -133,6 +133,27 @@ def tiny_data(tmp_path_factory):
     return root
 
 
+def test_no_field_2x_trains_twice_the_steps_with_its_own_schedule(tiny_data, tmp_path):
+    """The equal-wall-clock arm: its job (and run) has twice --steps, the table names its length, and arms without
+    the factor keep the job.json of studies written before it existed (no steps_factor key: not stale)."""
+    from legau_min.train import read_checkpoint
+
+    assert "steps_factor" not in arm_spec("full") and arm_spec("no_field_2x")["steps_factor"] == 2
+    out = tmp_path / "o"
+    argv = ["--config", "tiny", "--data", str(tiny_data), "--out", str(out), "--arms", "full,no_field_2x", "--seeds",
+            "0", "--steps", "3", "--val-samples", "2", "--parallel", "1"]  # fmt: skip
+    assert main(argv) == 0
+    run = out / "runs" / "no_field_2x" / "seed0"
+    job = json.loads((run / "job.json").read_text())
+    assert job["steps"] == 6 and job["model"] == {"use_field": False}
+    blob = read_checkpoint(run / "last.pt")
+    assert blob["step"] == 6 and json.loads((run / "result.json").read_text())["step"] == 6
+    assert blob["train_config"]["steps"] == 6  # its schedule runs to zero at step 6, not 3
+    assert json.loads((out / "runs" / "full" / "seed0" / "job.json").read_text())["steps"] == 3
+    md = (out / "ablation.md").read_text()
+    assert "| no_field_2x (6 steps) | 1 |" in md and "| full | 1 |" in md
+
+
 def test_bad_study_options_are_named(tiny_data, tmp_path):
     base = ["--config", "tiny", "--data", str(tiny_data), "--out", str(tmp_path / "o"), "--steps", "3"]
     with pytest.raises(BadInput, match="unknown arm 'fullx'"):
