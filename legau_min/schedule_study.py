@@ -9,7 +9,7 @@ and without the field. The runs live in one folder, RUNS/ARM_N (ARM `full` or `n
     python -m legau_min eval --checkpoint RUNS/full_10000/last.pt --data data/legau_small --split val \\
         --json RUNS/full_10000/eval_val.json
 
-A run trained elsewhere (the shipped checkpoints are the 5,000-step runs) is adopted by a file
+A run trained elsewhere (the 5,000-step runs: data_samples/legau_small_5000.pt, legau_small_nofield_5000.pt) is adopted by a file
 RUNS/ARM_N/checkpoint.txt that holds its path, beside its eval_val.json. This command reads every run folder,
 checks that each checkpoint is what its folder says (N steps, the arm's model, one recipe), and writes
 OUT/NAME.json, NAME.md and NAME.png:

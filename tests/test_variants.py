@@ -190,7 +190,7 @@ def test_build_model_picks_the_class_and_legau_refuses_a_variant():
          (None, N, T)),
         (dict(pose_reads_field=True, pose_heads="three"), ["pose_reads_field", "pose_heads"], C,
          (G, N, FieldThreePoseHeads)),
-        # without the field there is nothing to write the points into: the shipped no-field checkpoint has it on
+        # without the field there is nothing to write the points into: the 5,000-step no-field checkpoint has it on
         (dict(use_field=False, field_from_points=True), [], LEGAU, (None, N, P)),
     ]  # fmt: skip
     for kw, switches, cls, want in cases:
