@@ -202,7 +202,17 @@ def format_page(s: dict) -> str:
     chosen = "pending (a length it needs is not trained yet)" if s["chosen"] is None else f"{s['chosen']:,} steps"
     if s["chosen"] is not None and None in s["chosen_per_arm"].values():
         chosen += " (the longest planned: the other arm's pending runs cannot make it longer)"
-    return "\n".join(lines) + f"\n\nRule: {s['rule']}. Per arm: {choice}. **Chosen: {chosen}.**\n"
+    page = "\n".join(lines) + f"\n\nRule: {s['rule']}. Per arm: {choice}. **Chosen: {chosen}.**\n"
+    pairs = [(n, v, s["runs"].get("no_field", {}).get(str(2 * int(n)))) for n, v in s["runs"].get("full", {}).items()]
+    pairs = [(n, v, w) for n, v, w in pairs if w is not None]
+    if pairs:  # equal training compute: a field step costs about two no-field steps (step_cost.md)
+        page += ("\nAt about equal training compute (a field step costs about two no-field steps: step_cost.md, "
+                 "`bench-train --compare`), val 5deg2cm:\n\n| full, steps | full | no_field, twice the steps | "
+                 "no_field | no_field - full |\n|---|---|---|---|---|\n")  # fmt: skip
+        for n, v, w in pairs:
+            page += (f"| {int(n):,} | {pc(v['5deg2cm'])} | {2 * int(n):,} | {pc(w['5deg2cm'])} | "
+                     f"{100 * (w['5deg2cm'] - v['5deg2cm']):+.1f} |\n")  # fmt: skip
+    return page
 
 
 def plot(s: dict, path: Path) -> None:

@@ -98,6 +98,8 @@ def test_summary_reads_every_run_and_writes_the_files(tmp_path, model, capsys):
     assert s["checkpoints"]["full"]["4"].endswith("adopted_full_4.pt")
     page = (tmp_path / "out" / "schedule_length.md").read_text()
     assert "| full | 2 | 40.0 | +10.0 |" in page and "**Chosen: 4 steps.**" in page
+    assert "| 2 | 40.0 | 4 | 50.0 | +10.0 |" in page and "| 4 | 50.0 | 8 | 51.0 | +1.0 |" in page  # full N, no_field 2N
+    assert "| 8 | 51.0 | 16 |" not in page  # no no_field_16: no pair
     assert (tmp_path / "out" / "schedule_length.png").stat().st_size > 1000
 
 
