@@ -403,7 +403,11 @@ def seed_bootstrap(arm: list[dict], base: list[dict], metric: str, group: str | 
     seed k of every arm sees the same batches), then instances within their category as `paired_bootstrap`
     does; an instance's rate is its mean over the drawn seeds. This adds the spread between training runs, which
     pooling the seeds hides (three seeds of one recipe differ by about 2 points). mid is the observed difference.
+    An arm with one seed gives [nan, nan, nan]: one run cannot show the spread between runs (its resamples would
+    all draw the same run), so is_real never calls its differences real.
     """
+    if len(arm) < 2 or len(base) < 2:
+        return [float("nan")] * 3
     per = [[instance_rates([s], metric, group) for s in x] for x in (arm, base)]
     common = sorted(set.intersection(*(set(r) for x in per for r in x))) if per[0] and per[1] else []
     if not common:
@@ -563,8 +567,8 @@ def format_markdown(summary: dict) -> str:
                   "instances has (almost) no spread, and no difference is called real from it."]  # fmt: skip
     lines += ["", "Arm minus full, points (fraction x 100). Two 95 % bootstrap intervals for each difference: "
               f"**p**, paired over test instances with the seeds pooled, and **s**, which also resamples the training "
-              f"seeds ({c['resamples']:,} resamples each, seed {c['bootstrap_seed']}); **real** = both exclude 0 on "
-              "the same side.", "",
+              f"seeds ({c['resamples']:,} resamples each, seed {c['bootstrap_seed']}; none where an arm has one seed, "
+              "whose differences are then never called real); **real** = both exclude 0 on the same side.", "",
               "| arm | what it changes | " + " | ".join(DELTA_METRICS) + " | camera 5deg2cm | laptop 5deg2cm | "
               "mug (handle visible) 5deg2cm | occluded 5deg2cm | unoccluded 5deg2cm |",
               "|" + "---|" * (2 + len(DELTA_METRICS) + len(GROUPS))]  # fmt: skip

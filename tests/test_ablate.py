@@ -84,6 +84,12 @@ def test_the_seed_bootstrap_adds_the_spread_between_training_runs():
     lo2, mid2, hi2 = seed_bootstrap(same, one, "10deg5cm")
     p2 = paired_bootstrap(instance_rates(same, "10deg5cm"), instance_rates(one, "10deg5cm"))
     assert mid2 == pytest.approx(p2[1]) and hi2 - lo2 == pytest.approx(p2[2] - p2[0], rel=0.15)
+    # one run of an arm shows no spread between runs: no seed interval, and nothing it compares is real
+    assert np.isnan(seed_bootstrap(arm[:1], base, "10deg5cm")).all()
+    assert np.isnan(seed_bootstrap(arm, base[:1], "10deg5cm")).all()
+    far = [_samples(b["rot_deg"] + 30.0, b["trans_cm"], inst, cat) for b in base[:1]]  # far worse, one seed
+    p1 = paired_bootstrap(instance_rates(far, "10deg5cm"), instance_rates(base, "10deg5cm"))
+    assert p1[2] < 0 and is_real(p1) and not is_real(p1, seed_bootstrap(far, base, "10deg5cm"))
 
 
 def test_a_degenerate_interval_is_never_real():
