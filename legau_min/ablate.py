@@ -19,7 +19,7 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
                   tokens_only - no_field: what 192 more learned tokens add)
     coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
     no_field_2x   no_field trained for twice --steps, with its own schedule: the full arm's wall time at most
-                  (equal wall-clock; a field step costs about 2.2 no-field steps)
+                  (equal wall-clock; a field step costs 2.1 to 2.6 no-field steps)
     observed, observed_anchored, anchored, means_no_colour, observed_no_colour, template
                   the field of this object (data_samples/results/field.md): the observed points in the planes
                   (observed_planes), the means learning from the 3D terms alone (means_from_shape), both, the
@@ -98,7 +98,7 @@ ARMS = {
         "both trunk factors 0.1 (the field's gradient 10x stronger in the trunk)",
         weights={"render_to_trunk": 0.1, "shape_to_trunk": 0.1},
     ),  # fmt: skip
-    # equal wall-clock: a no-field step costs less than half a field step (2.2x, step_cost.md), so no_field trained
+    # equal wall-clock: a no-field step costs less than half a field step (2.1-2.6x, step_cost.md), so no_field trained
     # for twice the steps has at most the full arm's training time (the comparison leans towards full)
     "no_field_2x": Arm(
         "no_field trained for twice the steps (its own schedule): at most full's wall time",

@@ -27,7 +27,8 @@ CKPT_VERSION = 3  # bump when the file layout or the model changes: older files 
 # 3: local attention in four groups (xy, xz, yz, local; version 2 ran it in two), Config.plane_upsample and the
 #    16^3 grid (a version-2 file would load with a decoder it was not trained with)
 RETRAIN = (
-    "python -m legau_min train --config small --data data/legau_small --out runs/legau_small --steps 5000 --threads 1"
+    "python -m legau_min train --config small --data data/legau_small --out runs/legau_small --steps 20000 --threads 1 "
+    "--val-every 500"
 )
 ADDED_SWITCHES = {"nocs_from_field": False, "nocs_second_pass": False, "pose_reads_field": False, "pose_heads": "one",
                   "nocs_confidence": False, "observed_planes": False, "observed_channels": 16}  # fmt: skip

@@ -205,9 +205,9 @@ def format_page(s: dict) -> str:
     page = "\n".join(lines) + f"\n\nRule: {s['rule']}. Per arm: {choice}. **Chosen: {chosen}.**\n"
     pairs = [(n, v, s["runs"].get("no_field", {}).get(str(2 * int(n)))) for n, v in s["runs"].get("full", {}).items()]
     pairs = [(n, v, w) for n, v, w in pairs if w is not None]
-    if pairs:  # equal training compute: a field step costs about two no-field steps (step_cost.md)
-        page += ("\nAt about equal training compute (a field step costs about two no-field steps: step_cost.md, "
-                 "`bench-train --compare`), val 5deg2cm:\n\n| full, steps | full | no_field, twice the steps | "
+    if pairs:  # about equal training compute: a field step costs 2.1-2.6 no-field steps (step_cost.md)
+        page += ("\nAt about equal training compute (a field step costs 2.1 to 2.6 no-field steps: step_cost.md, "
+                 "`bench-train --compare`; no_field at twice the steps trains for less time than full), val 5deg2cm:\n\n| full, steps | full | no_field, twice the steps | "
                  "no_field | no_field - full |\n|---|---|---|---|---|\n")  # fmt: skip
         for n, v, w in pairs:
             page += (f"| {int(n):,} | {pc(v['5deg2cm'])} | {2 * int(n):,} | {pc(w['5deg2cm'])} | "
