@@ -98,8 +98,8 @@ ARMS = {
         "both trunk factors 0.1 (the field's gradient 10x stronger in the trunk)",
         weights={"render_to_trunk": 0.1, "shape_to_trunk": 0.1},
     ),  # fmt: skip
-    # equal wall-clock: a no-field step costs less than half a field step (2.1-2.6x, step_cost.md), so no_field trained
-    # for twice the steps has at most the full arm's training time (the comparison leans towards full)
+    # equal wall-clock: a no-field step costs less than half a field step (2.1-2.6x, step_cost.md), so no_field
+    # trained for twice the steps has at most the full arm's training time (the comparison leans towards full)
     "no_field_2x": Arm(
         "no_field trained for twice the steps (its own schedule): at most full's wall time",
         model={"use_field": False},
@@ -163,7 +163,7 @@ ARMS = {
 DERIVED = {"nocs_pose": ("full", "nocs", 0)}  # name: (base arm, pose_from, refine steps); plus <arm>_refineN
 MAIN_ARMS = ("full", "no_field", "no_semantic", "no_text")  # the issue asks >= 3 seeds for these
 FRONTS = ("camera", "laptop", "mug (handle visible)")  # categories (and the mug group) whose front matters
-METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm", "VUS@5deg2cm")  # the pose metrics of the tables, eval's keys
+METRICS = ("10deg5cm", "5deg2cm", "IoU75", "VUS@10deg5cm", "VUS@5deg2cm")  # the tables' pose metrics, eval's keys
 FIELD_METRICS = ("silhouette_iou", "psnr_masked", "psnr_flat_oracle", "chamfer_l1", "chamfer_l1_medoid")
 DELTA_METRICS = {"10deg5cm": (10.0, 5.0), "5deg2cm": (5.0, 2.0), "IoU75": None, "VUS@5deg2cm": (5.0, 2.0, "vus")}
 """The metrics of the differences: (degrees, centimetres) a success threshold, None IoU75, (a, b, "vus") a sample's

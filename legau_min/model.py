@@ -214,8 +214,8 @@ variants.build_model builds them."""
 
 def variant_switches(cfg: Config) -> list[str]:
     """The VARIANT_SWITCHES on in cfg that change the model: field_from_points only with the field (without it there
-    is no decoder to write into; the 5,000-step no-field checkpoint, legau_small_nofield_5000.pt, was saved with field_from_points on, its
-    default then)."""
+    is no decoder to write into; the 5,000-step no-field checkpoint, legau_small_nofield_5000.pt, was saved with
+    field_from_points on, its default then)."""
     return [s for s, on in VARIANT_SWITCHES.items()
             if getattr(cfg, s) == on and (s != "field_from_points" or cfg.use_field)]  # fmt: skip
 

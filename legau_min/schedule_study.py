@@ -9,8 +9,8 @@ and without the field. The runs live in one folder, RUNS/ARM_N (ARM `full` or `n
     python -m legau_min eval --checkpoint RUNS/full_10000/last.pt --data data/legau_small --split val \\
         --json RUNS/full_10000/eval_val.json
 
-A run trained elsewhere (the 5,000-step runs: data_samples/legau_small_5000.pt, legau_small_nofield_5000.pt) is adopted by a file
-RUNS/ARM_N/checkpoint.txt that holds its path, beside its eval_val.json. This command reads every run folder,
+A run trained elsewhere (the 5,000-step runs: data_samples/legau_small_5000.pt, legau_small_nofield_5000.pt) is
+adopted by a file RUNS/ARM_N/checkpoint.txt that holds its path, beside its eval_val.json. This command reads every run folder,
 checks that each checkpoint is what its folder says (N steps, the arm's model, one recipe), and writes
 OUT/NAME.json, NAME.md and NAME.png:
 
@@ -207,8 +207,9 @@ def format_page(s: dict) -> str:
     pairs = [(n, v, w) for n, v, w in pairs if w is not None]
     if pairs:  # about equal training compute: a field step costs 2.1-2.6 no-field steps (step_cost.md)
         page += ("\nAt about equal training compute (a field step costs 2.1 to 2.6 no-field steps: step_cost.md, "
-                 "`bench-train --compare`; no_field at twice the steps trains for less time than full), val 5deg2cm:\n\n| full, steps | full | no_field, twice the steps | "
-                 "no_field | no_field - full |\n|---|---|---|---|---|\n")  # fmt: skip
+                 "`bench-train --compare`; no_field at twice the steps trains for less time than full), val "
+                 "5deg2cm:\n\n| full, steps | full | no_field, twice the steps | no_field | no_field - full |\n"
+                 "|---|---|---|---|---|\n")  # fmt: skip
         for n, v, w in pairs:
             page += (f"| {int(n):,} | {pc(v['5deg2cm'])} | {2 * int(n):,} | {pc(w['5deg2cm'])} | "
                      f"{100 * (w['5deg2cm'] - v['5deg2cm']):+.1f} |\n")  # fmt: skip
