@@ -31,7 +31,8 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
 
 Layout: the run folders are RUNS/<arm>/seed<k>/ (a `train` run folder: last.pt, log.jsonl, train.out, plus
 job.json, the job's settings, result.json, its scores, and samples.npz, its per-sample errors). The summary
-goes to OUT/ablation.json, OUT/ablation.md and OUT/ablation.png, and every run's per-sample errors to
+goes to OUT/ablation.json, OUT/ablation.md and OUT/ablation.png (OUT/ablation_val.png: the val curves of runs that
+logged them, adopted ones), and every run's per-sample errors to
 OUT/ablation_samples.npz (`bundle_samples`; `load_samples` reads it back). `--resume` skips finished runs (result.json
 present), continues half-finished ones from last.pt (exact: train's resume) and refuses a run folder whose
 job.json names other settings (a stale run).
@@ -451,6 +452,35 @@ def _mean_std(values: list[float]) -> tuple[float, float]:
 # --------------------------------------------------------------------------------------------------
 
 
+def decoder_trains(name: str) -> bool:
+    """Whether the arm's Gaussian decoder learns anything: a field, and a rendered or 3D term that reaches it
+    (tokens_only and no_render build the decoder and never run it; their field metrics are not reported)."""
+    from .train import TrainConfig, field_count
+
+    base = ARMS[arm_spec(name).get("base", name)]
+    tc = TrainConfig(**base.train)
+    return base.model.get("use_field", True) is not False and field_count(tc, tc.batch_size, tc.render_objects) > 0
+
+
+def val_log(folder: Path) -> tuple[list[dict], int | None]:
+    """A train run's validations during training, ([{"step", "metrics"}, ...], the val samples each scored): the
+    records of its log.jsonl, or of the folder an adopted run came from (adopted_from.txt), or those its checkpoint
+    carries (an exported file's train_log). The runs an ablation trains validate once, at the end (val_every 0); an
+    adopted run (a shipped or length-study run) may have logged one every 500 steps: the curve the val figure draws."""
+    from .checkpoints import read_checkpoint
+    from .runs import read_log
+
+    last = folder / "last.pt"
+    if not last.exists():
+        return [], None  # a derived arm: it scores another arm's checkpoint
+    blob = read_checkpoint(last)
+    origin = folder / "adopted_from.txt"
+    logs = [folder / "log.jsonl"] + ([Path(origin.read_text().strip()).parent / "log.jsonl"] if origin.exists() else [])
+    log = next((read_log(f) for f in logs if f.exists()), None) or blob.get("train_log") or []
+    by_step = {e["step"]: e for e in log if e.get("kind") == "val" and e["step"] <= blob["step"]}  # a resume's repeat
+    return [by_step[k] for k in sorted(by_step)], (blob.get("train_config") or {}).get("val_samples")
+
+
 def summarise(study: dict, runs: Path) -> dict:
     """Collect every finished run of the study into the ablation.json layout (see the issue)."""
     arms, samples = {}, {}
@@ -462,8 +492,19 @@ def summarise(study: dict, runs: Path) -> dict:
                 continue
             r = json.loads((f / "result.json").read_text())
             cats = {c: r["per_category"][c] for c in list(CATEGORY_NAMES) + list(FRONTS) if c in r["per_category"]}
-            per_seed[str(k)] = {"overall": r["overall"], "per_category": cats, "wall_s": r.get("wall_s"),
-                                "step_s": r.get("step_s"), "val": r.get("val"),
+            vals, n_val = val_log(f)
+            val = r.get("val")
+            if val is None and vals and vals[-1]["step"] == r.get("step") and n_val == study["val_samples"]:
+                val = vals[-1]["metrics"]  # an adopted run: its own end-of-run validation, from its log
+            wall = r.get("wall_s")
+            if (f / "adopted_from.txt").exists() and wall is not None and r.get("train_s") is not None:
+                wall += r["train_s"]  # trained elsewhere: its training seconds, then the scoring here
+            overall = r["overall"]
+            if not decoder_trains(name):  # the decoder is built but never trained: its renders score nothing
+                overall = {key: v for key, v in overall.items() if key not in FIELD_METRICS}
+            per_seed[str(k)] = {"overall": overall, "per_category": cats, "wall_s": wall,
+                                "step_s": r.get("step_s"), "val": val,
+                                "val_curve": [[e["step"], e["metrics"]["5deg2cm"]] for e in vals],
                                 "refine_s_per_crop": r.get("refine_s_per_crop")}  # fmt: skip
             with np.load(f / "samples.npz") as z:
                 samples[name].append({key: z[key] for key in z.files})
@@ -539,7 +580,8 @@ def format_markdown(summary: dict) -> str:
     lines = [f"# Ablation: {c['steps']} steps, batch {c['batch_size']}, trained on {c['data']}, scored on the "
              f"{c['n_test']} {c.get('split', 'test')} samples of {c['test_data']}", "",
              "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step (training) and wall (train "
-             "and score) are the median run's.",
+             "and score; an adopted run: its training elsewhere, then the scoring) are the median run's; no field "
+             "metrics where the decoder never trains.",
              "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | VUS@5deg2cm | camera | laptop "
              "| mug (handle visible) | silhouette IoU | PSNR (dB) | s/step | wall (min) |", "|" + "---|" * 14]  # fmt: skip
     for name, a in arms.items():
@@ -561,6 +603,11 @@ def format_markdown(summary: dict) -> str:
             if "groups" in a:
                 cells = [_pm(a["groups"][g], a["groups_std"][g], "5deg2cm") for g in GROUPS]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    curves = curves_of(summary)
+    if curves:
+        lines += ["", f"Val 5deg2cm during training ({c['val_samples']} val samples; the study's own runs validate "
+                  f"once, at their end): {', '.join(curves)} ({len(next(iter(curves.values())))} validations), "
+                  f"drawn in {c.get('name', 'ablation')}_val.png."]  # fmt: skip
     small = summary.get("small_categories")
     if small:
         lines += ["", f"**Too few test instances for an interval** in {', '.join(small)}: a bootstrap over so few "
@@ -655,6 +702,30 @@ def plot_summary(summary: dict, path) -> None:
         fig.savefig(f, format="png")
 
 
+def curves_of(summary: dict) -> dict[str, list]:
+    """{"ARM seed K": [[step, val 5deg2cm], ...]} for every run that validated more than once during training."""
+    return {f"{name} seed {k}": r["val_curve"] for name, a in summary["arms"].items() for k, r in a["seeds"].items()
+            if len(r.get("val_curve") or []) > 1}  # fmt: skip
+
+
+def plot_val_curves(summary: dict, path) -> None:
+    """NAME_val.png: val 5deg2cm against the step of every run that logged validations during training (`curves_of`),
+    the arms on one figure; the arms' own runs validate only at their end, so their points are in the json."""
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(6.4, 3.6), dpi=100, layout="constrained")
+    ax = fig.subplots()
+    for label, curve in curves_of(summary).items():
+        x, y = zip(*curve)
+        ax.plot(x, [100 * v for v in y], "-" if label.startswith("full ") else "--", label=label)
+    ax.set_xlabel("step")
+    ax.set_ylabel(f"val 5deg2cm (%), {summary['config']['val_samples']} samples")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    with atomic_write(Path(path)) as f:
+        fig.savefig(f, format="png")
+
+
 SAMPLE_KEYS = ("rot_deg", "trans_cm", "iou")  # what differs between runs; the rest describes the test samples
 
 
@@ -724,7 +795,8 @@ def _compare_main(path: str, arm: str, base: str) -> int:
 
 
 def write_outputs(study: dict, runs: Path, out: Path) -> dict:
-    """OUT/NAME.json (the summary), NAME.md (its tables), NAME.png (its figure), NAME_samples.npz (bundle_samples)."""
+    """OUT/NAME.json (the summary), NAME.md (its tables), NAME.png (its figure), NAME_samples.npz (bundle_samples),
+    and NAME_val.png (`plot_val_curves`) when a run logged validations during training."""
     summary = summarise(study, runs)
     out.mkdir(parents=True, exist_ok=True)
     name = study.get("name", "ablation")
@@ -736,6 +808,8 @@ def write_outputs(study: dict, runs: Path, out: Path) -> dict:
         f.write(format_markdown(summary))
     if summary["arms"]:
         plot_summary(summary, out / f"{name}.png")
+    if curves_of(summary):
+        plot_val_curves(summary, out / f"{name}_val.png")
     return summary
 
 

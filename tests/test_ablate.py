@@ -11,6 +11,7 @@ from legau_min import data
 from legau_min.ablate import (
     SAMPLE_KEYS,
     arm_spec,
+    decoder_trains,
     instance_rates,
     is_real,
     load_samples,
@@ -129,6 +130,9 @@ def test_tokens_only_trains_the_plane_tokens_but_never_the_decoder_and_coupled_s
     assert model.field.planes.grad is not None and model.field.planes.grad.abs().sum() > 0
     w = LossWeights(**arm_spec("coupled")["weights"])
     assert (w.render_to_trunk, w.shape_to_trunk) == (0.1, 0.1)
+    # so the tables leave out its field metrics (an untrained decoder's renders), as they do for no_field
+    assert [decoder_trains(a) for a in ("full", "coupled", "tokens_only", "no_render", "no_field", "nocs_pose")] == [
+        True, True, False, False, False, True]  # fmt: skip
 
 
 @pytest.fixture(scope="module")
@@ -299,6 +303,16 @@ def test_adopt_scores_a_run_trained_with_the_jobs_recipe_and_refuses_another(tin
     a, b = read_checkpoint(run / "last.pt"), read_checkpoint(ext / "last.pt")
     assert all(torch.equal(a["state_dict"][k], b["state_dict"][k]) for k in b["state_dict"])
     assert json.loads((run / "result.json").read_text())["step"] == 3
+    # its validations during training (one per step) are its val curve, drawn; its last one is its val
+    logged = [json.loads(x) for x in (ext / "log.jsonl").read_text().splitlines()]
+    logged = [e for e in logged if e.get("kind") == "val"]
+    seed = json.loads((out / "ablation.json").read_text())["arms"]["full"]["seeds"]["0"]
+    assert seed["val_curve"] == [[e["step"], e["metrics"]["5deg2cm"]] for e in logged] and len(logged) == 3
+    assert seed["val"] == logged[-1]["metrics"] and logged[-1]["step"] == 3
+    assert (out / "ablation_val.png").stat().st_size > 5_000
+    r = json.loads((run / "result.json").read_text())  # its wall: the training it had elsewhere, then the scoring
+    assert seed["wall_s"] == pytest.approx(r["wall_s"] + b["elapsed_s"]) and b["elapsed_s"] > 0
+    assert "full seed 0 (3 validations), drawn in ablation_val.png" in (out / "ablation.md").read_text()
 
 
 def test_compare_scores_two_recipes_from_a_bundle_as_eval_and_the_bootstrap_do(tmp_path, capsys):
