@@ -551,7 +551,9 @@ def summarise(study: dict, runs: Path) -> dict:
         inst, cat = np.asarray(first["instance"]), np.asarray(first["category"])
         small = [f"{c} ({len(np.unique(inst[cat == c]))})" for c in np.unique(cat)
                  if len(np.unique(inst[cat == c])) < MIN_INSTANCES]  # fmt: skip
-    return {"config": study, "arms": arms, "deltas": deltas, "small_categories": small}
+    missing = [f"{name}/seed{k}" for name, seeds in study["seeds"].items() for k in seeds
+               if str(k) not in arms.get(name, {}).get("seeds", {})]  # fmt: skip
+    return {"config": study, "arms": arms, "deltas": deltas, "small_categories": small, "missing": missing}
 
 
 def _doc(name: str) -> str:
@@ -579,6 +581,10 @@ def format_markdown(summary: dict) -> str:
     c, arms = summary["config"], summary["arms"]
     lines = [f"# Ablation: {c['steps']} steps, batch {c['batch_size']}, trained on {c['data']}, scored on the "
              f"{c['n_test']} {c.get('split', 'test')} samples of {c['test_data']}", "",
+             *([f"**Unfinished**: {len(summary['missing'])} of {sum(map(len, c['seeds'].values()))} planned runs "
+                f"have no score yet ({', '.join(summary['missing'])}); `ablate --resume` with the same options "
+                "continues them, and the tables below hold the finished runs only.", ""]
+               if summary.get("missing") else []),
              "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step (training) and wall (train "
              "and score; an adopted run: its training elsewhere, then the scoring) are the median run's; no field "
              "metrics where the decoder never trains.",
@@ -696,8 +702,9 @@ def plot_summary(summary: dict, path) -> None:
     for ax in axes[len(panels) + len(DELTA_METRICS) :]:
         ax.set_visible(False)
     c = summary["config"]
+    left = f"; unfinished: {len(summary['missing'])} planned runs missing" if summary.get("missing") else ""
     fig.suptitle(f"Ablation: {c['steps']} steps, batch {c['batch_size']}, {c.get('split', 'test')} split of {c['test_data']} "
-                 "(dots: seeds; bars: their mean)")  # fmt: skip
+                 f"(dots: seeds; bars: their mean{left})")  # fmt: skip
     with atomic_write(Path(path)) as f:
         fig.savefig(f, format="png")
 

@@ -507,9 +507,10 @@ class LossWeights:
     rotations and colours still get it), so the means learn from the anchor term alone, whose target is where they
     belong (the centroid of the surface in each cell). Without it the anchor does not move: in the template
     checkpoint (legau_small_template.pt) the SSIM term's gradient on the decoder's offset rows is 2.8 times the
-    anchor's, and the learned offsets (anchor L1 0.0332 on val) are barely better than none (0.0341) and far from the category's own
-    template (0.0251; `python -m legau_min bench-field`, data_samples/results/field.md). Off: screened with the
-    observed planes (variants.ObservedPlanes) on val at 5,000 steps, the pair moved the anchor and the Chamfer-L1
+    anchor's, and the learned offsets (anchor L1 0.0327 on 96 test samples) are barely better than none (0.0337)
+    and far from the category's average offsets (0.0253; `python -m legau_min bench-field --checkpoint
+    data_samples/legau_small_template.pt --data data/t --split test`, data_samples/results/field.md). Off: screened
+    with the observed planes (model.ObservedPlanes) on val at 5,000 steps, the pair moved the anchor and the Chamfer-L1
     (-6 %) but cost 0.05 of silhouette IoU (field.md).
     `means_without_colour` (on) stops only the colour terms' gradient to the means (RGB L1, SSIM, feature): the
     depth and silhouette terms come from a second splat, without colours, whose means keep their gradient, so the

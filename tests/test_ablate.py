@@ -18,6 +18,7 @@ from legau_min.ablate import (
     main,
     paired_bootstrap,
     seed_bootstrap,
+    write_outputs,
 )
 from legau_min.errors import BadInput, MissingFile
 
@@ -267,8 +268,14 @@ def test_resume_continues_a_half_finished_run_from_its_last_checkpoint(tiny_data
                      progress=False)  # fmt: skip
     train(tc, log=lambda *_: None, callback=stop, overwrite=True)
     assert read_checkpoint(run / "last.pt")["step"] == 2
+    # the summary of a study stopped here says what is missing (the tables hold the finished runs only)
+    study = json.loads((out / "ablation.json").read_text())["config"]
+    assert write_outputs(study, out / "runs", out)["missing"] == ["full/seed0"]
+    md = (out / "ablation.md").read_text()
+    assert "**Unfinished**: 1 of 2 planned runs have no score yet (full/seed0)" in md and "| full |" not in md
     capsys.readouterr()
     assert main([*argv, "--resume"]) == 0
+    assert "Unfinished" not in (out / "ablation.md").read_text()
     assert "1 finished run(s) skipped: no_field/seed0" in capsys.readouterr().out
     assert done.stat().st_mtime_ns == stamp  # the finished run is untouched
     assert "resumed" in (run / "train.out").read_text() and read_checkpoint(run / "last.pt")["step"] == 4

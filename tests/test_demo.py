@@ -24,8 +24,8 @@ def test_demo_with_the_shipped_checkpoint_scores_the_field(tmp_path, capsys):
                       r"masked PSNR ([\d.]+) dB \(flat-colour oracle ([\d.]+) dB\)", out)  # fmt: skip
     assert [r[0] for r in rows] == ["0", "1"]
     iou, depth, psnr, flat = (np.array([float(r[k]) for r in rows]) for k in (1, 2, 3, 4))
-    # plausible ranges for a trained field (the shipped one: IoU about 0.9, depth error 0.08-0.14 of the diagonal
-    # in these two views, PSNR 17-18 dB)
+    # plausible ranges for a trained field (the shipped one: IoU about 0.9, depth error 0.07-0.14 of the diagonal
+    # in these two views, PSNR 17-20 dB)
     assert np.all((iou > 0.5) & (iou <= 1)) and np.all((psnr > 10) & (psnr < 40)) and np.all(flat > 10)
     assert np.all((depth >= 0) & (depth < 0.5))
 
