@@ -96,12 +96,27 @@ def test_nocs_loss_y_cone_is_zero_for_any_spin_and_beats_a_discrete_search():
     assert mixed == pytest.approx(want, rel=1e-9)
 
 
-def test_nocs_loss_gradients_finite_including_degenerate_cone():
-    pred = torch.full((2, 10, 3), 0.5, dtype=torch.float64, requires_grad=True)  # A = B = 0 for atan2
-    gt = torch.rand(2, 10, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(4))
-    loss = L.nocs_loss(pred, gt, ["y-cone", "none"])
-    loss.backward()
-    assert torch.isfinite(pred.grad).all() and pred.grad.abs().sum() > 0
+def test_nocs_loss_gradient_is_the_hand_smooth_l1_gradient_with_the_cone_target_held_fixed():
+    """d loss / d pred = clip((pred - target) / beta, -1, 1) / numel, the target of a y-cone sample being the ground
+    truth turned by the least-squares angle (numpy, from the sums A and B) and held fixed (no gradient through the
+    angle); also where that angle is degenerate (pred at the centre: A = B = 0), where the gradient stays finite."""
+    g = torch.Generator().manual_seed(4)
+    gt = _rand_nocs(g, B=3, N=40)
+    sym = ["y-cone", "none", "y-cone"]
+    for p0 in (_rand_nocs(g, B=3, N=40), torch.full((3, 40, 3), 0.5, dtype=torch.float64)):
+        pred = p0.clone().requires_grad_()
+        L.nocs_loss(pred, gt, sym, beta=0.1).backward()
+        P, G = p0.numpy() - 0.5, gt.numpy() - 0.5
+        target = gt.numpy().copy()
+        for b in (0, 2):  # the cone samples: R_y(theta) g = (c gx + s gz, gy, -s gx + c gz)
+            A = (P[b, :, 0] * G[b, :, 0] + P[b, :, 2] * G[b, :, 2]).sum()
+            B = (P[b, :, 0] * G[b, :, 2] - P[b, :, 2] * G[b, :, 0]).sum()
+            c, s = np.cos(np.arctan2(B, A)), np.sin(np.arctan2(B, A))
+            target[b] = np.stack([c * G[b, :, 0] + s * G[b, :, 2], G[b, :, 1], -s * G[b, :, 0] + c * G[b, :, 2]], -1)
+            target[b] += 0.5
+        d = p0.numpy() - target
+        assert np.isfinite(pred.grad.numpy()).all()
+        np.testing.assert_allclose(pred.grad.numpy(), np.clip(d / 0.1, -1, 1) / d.size, rtol=1e-10, atol=1e-15)
 
 
 def test_nocs_loss_bad_input():

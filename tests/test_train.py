@@ -11,6 +11,7 @@ from dataclasses import replace
 import numpy as np
 import pytest
 import torch
+import torch.nn.functional as F
 
 from legau_min.data import SAMPLES_DIR
 from legau_min.encoder import feature_targets, load_feature_pca, load_image_encoder
@@ -25,6 +26,7 @@ from legau_min.train import (
     clip_effect,
     clip_gradients,
     export_model,
+    field_count,
     grad_shares,
     load_checkpoint,
     loss_terms,
@@ -219,6 +221,32 @@ def test_loss_terms_all_present_finite_and_reach_the_field(tmp_path, enc, data):
         hand_r = torch.where(cone, err6[:, 3:].mean(-1), err6.mean(-1)).mean()
     for name, hand in (("trans", hand_t), ("size", hand_s), ("rot", hand_r)):
         assert float(terms[name].detach()) == pytest.approx(float(hand), rel=1e-6, abs=1e-7), name
+    # the rendered terms, by hand: one `rasterize` per (sample i, view views[i][j]) against that sample's own
+    # supervision image of that view, summed pixel by pixel (a wrong sample or view index changes the values)
+    with torch.no_grad():
+        out = model(b, image_features=feats, field_rows=field_count(tc, len(b), len(views)))
+        sums = dict.fromkeys(("rgb", "depth", "n_in", "in", "out", "n_out", "feat"), 0.0)
+        n_rgb = 0
+        for i, vs in enumerate(views):
+            for v in map(int, vs):
+                cols = torch.cat([out.colors[i], out.features[i]], -1)
+                one = rasterize(out.means[i], out.quats[i], out.scales[i], out.opacities[i], cols,
+                                b.sup_viewmat[i, v], b.sup_K[i, v], *b.sup_rgb.shape[-2:][::-1])  # fmt: skip
+                rgb, feat = one.color[..., :3].permute(2, 0, 1), one.color[..., 3:].permute(2, 0, 1)
+                m = b.sup_mask[i, v, 0].bool()
+                sums["rgb"] += float((rgb - b.sup_rgb[i, v]).abs().sum())
+                n_rgb += rgb.numel()
+                sums["depth"] += float((one.depth - b.sup_depth[i, v, 0]).abs()[m].sum())
+                sums["n_in"] += int(m.sum())
+                sums["in"] += float((1 - one.alpha)[m].sum())
+                sums["out"] += float(one.alpha[~m].sum())
+                sums["n_out"] += int((~m).sum())
+                cos = F.cosine_similarity(feat, targets[i, v], dim=0, eps=1e-8)
+                sums["feat"] += float((1 - cos)[m].sum())
+    hand = {"rgb_l1": sums["rgb"] / n_rgb, "depth": sums["depth"] / sums["n_in"],
+            "mask": 0.5 * (sums["in"] / sums["n_in"] + sums["out"] / sums["n_out"]), "feature": sums["feat"] / sums["n_in"]}  # fmt: skip
+    for name, value in hand.items():
+        assert float(terms[name].detach()) == pytest.approx(value, rel=1e-4, abs=1e-6), name
 
 
 def test_resume_is_exact_and_ctrl_c_saves(tmp_path, enc, data):
