@@ -83,8 +83,23 @@ def test_oracle_scores_perfectly(ds):
     assert o["chamfer_l1"] == pytest.approx(0.0, abs=1e-9) and o["empty_fields"] == 0
     assert o["n"] == len(idx)
     # the true surface splatted with small Gaussians covers the true silhouette, wider by about half a pixel at
-    # the rims (the splatter's 0.3 px^2 blur), which at 32 x 32 costs a quarter of the IoU
-    assert 0.65 < o["silhouette_iou"] <= 1 and 0.65 < res["per_sample"]["silhouette_iou"].min()
+    # the rims (the splatter's 0.3 px^2 blur), which at 32 x 32 costs a quarter of the IoU: by hand, one
+    # rasterize per view, alpha > 0.5 against the true mask, for four of the samples
+    from legau_min.splat import rasterize
+
+    per = res["per_sample"]
+    for k in (0, 3, 7, len(idx) - 1):
+        b = ds.batch([int(per["index"][k])])
+        g = Oracle(ds)(b)
+        h, w = b.sup_mask.shape[-2:]
+        ious = []
+        for v in range(b.sup_mask.shape[1]):
+            a = rasterize(g.means[0], g.quats[0], g.scales[0], g.opacities[0], g.colors[0], b.sup_viewmat[0, v],
+                          b.sup_K[0, v], w, h).alpha > 0.5  # fmt: skip
+            m = b.sup_mask[0, v, 0].bool()
+            ious.append(float((a & m).sum() / (a | m).sum()))
+        assert per["silhouette_iou"][k] == pytest.approx(np.mean(ious), abs=1e-6)
+    assert 0.65 < o["silhouette_iou"] <= 1 and 0.65 < per["silhouette_iou"].min()
     assert set(res["per_category"]) >= {"bottle", "bowl", "camera", "can", "laptop", "mug"}
 
 
@@ -104,10 +119,16 @@ def test_summarise_matches_hand_computation():
     per = {"category": cats, "iou": rng.uniform(0.3, 1, 10), "rot_deg": rng.uniform(0, 20, 10),
            "trans_cm": rng.uniform(0, 6, 10), "handle_visible": np.array([1, 1, 0, 1, 0, 0, 1, 1, 1, 1], bool)}  # fmt: skip
     res = summarise(per)
-    # overall = per-class metrics averaged over the two classes (each class weighs the same)
-    ref = metrics_from_errors(per["iou"], per["rot_deg"], per["trans_cm"], cats)
-    for k, v in ref.items():
-        assert res["overall"][k] == pytest.approx(v)
+    # overall = per-class metrics averaged over the two classes (each class weighs the same): the accuracies by
+    # hand (strict thresholds), the AUCs and VUSs from each class's own errors alone
+    ok = {"IoU25": per["iou"] > 0.25, "IoU50": per["iou"] > 0.5, "IoU75": per["iou"] > 0.75}
+    ok.update({f"{a}deg{b}cm": (per["rot_deg"] < a) & (per["trans_cm"] < b) for a in (5, 10) for b in (2, 5)})
+    for k, hit in ok.items():
+        assert res["overall"][k] == pytest.approx((hit[cats == "mug"].mean() + hit[cats == "can"].mean()) / 2), k
+    one = [metrics_from_errors(per["iou"][cats == c], per["rot_deg"][cats == c], per["trans_cm"][cats == c],
+                               cats[cats == c]) for c in ("mug", "can")]  # fmt: skip
+    for k in [k for k in one[0] if k.startswith(("AUC", "VUS"))]:
+        assert res["overall"][k] == pytest.approx((one[0][k] + one[1][k]) / 2), k
     hid = res["per_category"]["mug (handle hidden)"]
     assert hid["n"] == 3
     sel = np.array([2, 4, 5])

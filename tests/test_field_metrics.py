@@ -5,8 +5,7 @@
   category with one instance (none and a note, not an error);
 - field_bench.floor_points / grid_floors (the perfect fields) and template_offsets against loops;
 - model.ObservedPlanes (Config.observed_planes, on in the shipped model): starts as the decoder without it, reads the
-  points, and sends the trunk only its factor;
-- LossWeights.means_from_shape: the rendered terms stop reaching the means, the anchor still does.
+  points, and sends the trunk only its factor (LossWeights.means_from_shape: tests/test_train.py).
 """
 
 from __future__ import annotations

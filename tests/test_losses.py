@@ -291,10 +291,11 @@ def test_features_geometry_default_is_what_training_uses():
     means = torch.randn(4, 3, requires_grad=True)
     opac = torch.rand(4, requires_grad=True)
     m2, o2 = L.features_geometry(means, opac, grad_to_geometry=False)
-    assert not m2.requires_grad and not o2.requires_grad
+    assert not m2.requires_grad and not o2.requires_grad and torch.equal(m2, means) and torch.equal(o2, opac)
     m3, o3 = L.features_geometry(means, opac)  # the default: the feature loss reaches geometry and opacity
-    (m3.sum() + o3.sum()).backward()
-    assert means.grad is not None and opac.grad is not None
+    assert torch.equal(m3, means) and torch.equal(o3, opac)  # the same values
+    (2 * m3.sum() + 3 * o3.sum()).backward()
+    assert torch.equal(means.grad, torch.full_like(means, 2.0)) and torch.equal(opac.grad, torch.full_like(opac, 3.0))
     assert L.LossWeights().feature_grad_to_geometry is True  # the same default: one splat for all channels
 
 

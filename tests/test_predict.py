@@ -54,6 +54,21 @@ def test_predict_returns_a_pose(model, sample):
     assert len(fig.axes) >= 5
 
 
+def test_the_shipped_model_poses_a_held_out_sample_against_its_truth(sample):
+    """The untrained model above checks the paths; the shipped one must get the pose of a held-out crop right: a
+    bottle of the val split, whose true pose the dataset stores (y-cone: only its y axis is defined), by the head
+    and by NOCS + Umeyama, within the benchmark's 5 degrees and 2 cm and its size within 5 %."""
+    from legau_min.checkpoints import SHIPPED_CHECKPOINT, load_checkpoint
+
+    shipped, _ = load_checkpoint(SHIPPED_CHECKPOINT)
+    rec = sample["rec"]
+    for pose_from in ("head", "nocs"):
+        p = predict(shipped, **args(sample), category="bottle", pose_from=pose_from)
+        y_deg = np.degrees(np.arccos(np.clip(p.R[:, 1] @ rec["R"][:, 1], -1, 1)))
+        assert y_deg < 5 and np.linalg.norm(p.t - rec["t"]) < 0.02, (pose_from, y_deg, p.t - rec["t"])
+        assert np.allclose(p.size, rec["size"], rtol=0.05), (pose_from, p.size, rec["size"])
+
+
 def test_prediction_figure_shows_the_fields_depth_beside_the_truth(model, sample):
     """With the true depths of two views the figure gets a second row: true depth, the field's depth, |error|, per
     view; the |error| panel's mean is evaluate.masked_depth_error of the same render."""

@@ -107,6 +107,9 @@ def test_the_update_is_bounded():
     assert np.all(rotation_angle_deg(r["R"].numpy(), R0.numpy()) <= 2.0 * np.sqrt(3) + 1e-3)
     assert np.all(((r["t"] - t0).abs() <= 0.01 * s0.norm(dim=1, keepdim=True) + 1e-6).numpy())
     assert np.all(np.abs(np.log((r["size"] / s0).numpy())) <= 0.02 + 1e-6)
+    # and the bounds bind: 30 degrees off, at these rates, each crop's update goes to the rotation's limit
+    # (a refinement that never moved, or kept its start, would pass the bounds above)
+    assert np.all(rotation_angle_deg(r["R"].numpy(), R0.numpy()) >= 0.9 * 2.0)
 
 
 def test_a_batch_is_refined_as_its_crops_one_by_one():

@@ -175,8 +175,8 @@ def test_fast_path_matches_tiled_reference_values_and_grads():
         loss = (out.color * weights[0]).sum() + (out.depth * weights[1]).sum() + (out.alpha * weights[2]).sum()
         grads.append(torch.autograd.grad(loss, params) + tuple(out))
     for a, b, c in zip(*grads):
-        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)
-        torch.testing.assert_close(c, b, rtol=0, atol=0)
+        torch.testing.assert_close(a, b, rtol=1e-9, atol=1e-9)  # the fast path against the tiled renderer
+        torch.testing.assert_close(c, b, rtol=0, atol=0)  # a dispatch check: reference=True is the tiled renderer
 
 
 def test_image_does_not_depend_on_tile_size_or_depth_slabs(monkeypatch):

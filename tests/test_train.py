@@ -260,8 +260,9 @@ def test_resume_is_exact_and_ctrl_c_saves(tmp_path, enc, data):
     tc_b = tiny_tc(tmp_path / "b")
     b = train(tc_b, data=data, callback=stop_at_2, log=lambda *_: None)
     assert b["interrupted"] and b["step"] == 2 and read_checkpoint(tmp_path / "b" / "last.pt")["step"] == 2
-    c = train(tc_b, resume=True, data=data, log=lambda *_: None)
-    assert c["step"] == 4
+    ran = []  # the steps the resumed call trains: 3 and 4 only (a resume that started over would train all four)
+    c = train(tc_b, resume=True, data=data, callback=lambda step, res: ran.append(step), log=lambda *_: None)
+    assert c["step"] == 4 and ran == [3, 4]
     sa, sc = a["model"].state_dict(), c["model"].state_dict()
     assert sa.keys() == sc.keys()
     for k in sa:

@@ -148,6 +148,9 @@ Adam's normalised noise and differ by up to 6 times their recorded value (about 
 
 @pytest.mark.parametrize("arm", list(ARMS))
 def test_each_variant_trains_as_it_did_inside_model_py(arm, recorded):
+    """A refactor guard, not a proof of behaviour: each variant's first training steps against the fingerprints
+    recorded when it still lived inside model.py (what each variant does is tested below, against hand
+    computations). Skipped under another torch version, whose kernels may round otherwise."""
     stored, _, data = recorded
     want = stored["arms"][arm]
     cfg = _config(want["config"])
