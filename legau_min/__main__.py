@@ -16,7 +16,7 @@ COMMANDS = {
     "demo": ("legau_min.demo", "main", "the README's main job: predict on a shipped sample and draw it"),
     "make-data": ("legau_min.data", "make_data_main", "generate a synthetic dataset on disk"),
     "bench-data": ("legau_min.data", "bench_data_main", "renderer views/s and sample generation samples/s"),
-    "make-samples": ("legau_min.data", "make_samples_main", "regenerate data_samples/ (the committed data)"),
+    "make-samples": ("legau_min.data", "make_samples_main", "regenerate data_samples/legau_samples (sample data)"),
     "make-text": ("legau_min.text", "make_text_main", "re-embed the category vocabulary (needs the [text] extra)"),
     "bench-splat": ("legau_min.splat_bench", "bench_main", "Gaussian splatter forward/backward timings and memory"),
     "bench-model": ("legau_min.model_bench", "main", "model parameters, step times, memory, per-component profile"),

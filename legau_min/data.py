@@ -8,7 +8,8 @@ One *sample* is one observed crop of one *instance* (a procedural shape, `shapes
    +-10 deg (`full_so3=True`: uniform rotations instead). Distance uniform in [0.45, 1.0] m, image position
    uniform in the central 60 % of the frame. The elevation is measured from the optical axis, not from the
    line of sight: an object high in the frame (up to 13.5 deg above the axis) at a low elevation is seen
-   slightly from below, about 2.5 % of default samples (a known quirk of the shipped data, kept so that the
+   slightly from below: 2.5 % of the 15,360 training samples of data/legau_small (the ray to the object's centre
+   runs along its up axis; a known quirk of the shipped data, kept so that the
    shipped samples and checkpoint stay reproducible).
 2. Crop. A square around the projected bounding box (side x 1.15-1.35, centre jittered by 5 %) is rendered
    *directly* at 64 x 64 through the crop's intrinsics (`geometry.crop_intrinsics`), so there is no resampling.
@@ -817,15 +818,20 @@ SAMPLES_RECIPE = dict(instances_per_category=4, samples_per_instance=12, val_ins
 
 
 def make_samples_main(argv=None) -> int:
-    """`python -m legau_min make-samples`: regenerate data_samples/legau_samples (the committed data)."""
+    """`python -m legau_min make-samples`: regenerate data_samples/legau_samples (the committed data), replacing it
+    only once the new folder is complete."""
     ap = ArgumentParser(prog="python -m legau_min make-samples", description=make_samples_main.__doc__)
     ap.add_argument("--out", default=str(SAMPLES_DIR), help="output folder (default: data_samples/legau_samples)")
     a = ap.parse_args(argv)
     out = Path(a.out)
+    new = out.with_name(out.name + ".new")  # built beside it: a failed run leaves the old samples in place
+    if new.exists():
+        shutil.rmtree(new)
+    s = make_dataset(new, CATEGORY_NAMES, **SAMPLES_RECIPE, progress=False)
     if out.exists():
         shutil.rmtree(out)
-    s = make_dataset(out, CATEGORY_NAMES, **SAMPLES_RECIPE, progress=False)
-    print(f"wrote {s['out']}: {s['train']} training + {s['val']} held-out samples in {s['seconds']:.1f} s")
+    new.rename(out)
+    print(f"wrote {out}: {s['train']} training + {s['val']} held-out samples in {s['seconds']:.1f} s")
     return 0
 
 

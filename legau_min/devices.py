@@ -28,7 +28,7 @@ def default_threads() -> int:
     """The torch threads train, eval and predict use when --threads is not given: the cores this process may run on
     (os.sched_getaffinity, which a container or `taskset` limits; os.cpu_count where that is missing), at most
     THREAD_CAP. Studies that run several trainings side by side pass --threads 1 (ablate does): two processes
-    with two threads each on two cores ran 5-16 times slower than with one. Under torchrun the cores are shared
+    with two threads each on two cores oversubscribe them (each thread pool waits on the other's). Under torchrun the cores are shared
     by the processes of this machine (LOCAL_WORLD_SIZE)."""
     try:
         cores = len(os.sched_getaffinity(0))

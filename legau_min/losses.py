@@ -371,7 +371,8 @@ def silhouette_loss(render_alpha: torch.Tensor, mask: torch.Tensor) -> torch.Ten
     would lower it too).
     Not in the paper (its RGB term sees the silhouette only through colour against a black background); added
     because the field otherwise collapses: at initialisation every Gaussian is the same grey, most of the cube
-    is empty, and the RGB loss lowers every opacity until none is left (observed near step 65 of short runs;
+    is empty, and the RGB loss lowers every opacity until none is left (from step 70 on in a 2-minute run of the
+    paper's sum: data_samples/results/shipped_model.md, "The collapse";
     once all opacities are ~0 the sigmoid has no gradient left and the feature loss sits at 1). LGM and
     TriplaneGaussian supervise alpha against the mask too.
     """
@@ -407,7 +408,8 @@ def features_geometry(*tensors: torch.Tensor, grad_to_geometry: bool = True) -> 
 
     Pass e.g. (means, quats, scales, opacities); returns them unchanged if grad_to_geometry, else detached.
     The default is what training uses (`LossWeights.feature_grad_to_geometry=True`, the shipped checkpoint too):
-    one splat of [rgb, features] serves every loss, where detaching needs a second splat of the features
+    one splat of [rgb, features] serves the colour and feature losses, where detaching needs a second splat of the
+    features (depth and silhouette have a splat of their own under `means_without_colour`)
     (`train.render_gaussians` calls this function for it). The two behaviours:
     - grad_to_geometry=False: the feature loss trains only the feature channels, as in Feature 3DGS,
       whose splatting kernel the paper adapts (its backward pass drops the feature gradient to alpha). The

@@ -445,7 +445,8 @@ def chamfer_l1(a, b, chunk: int = 512) -> np.ndarray:
 SEEN_TOL = 0.02
 """Canonical units (object diagonal 1): a true-surface point within this distance of an observed point's true
 canonical position was seen in the crop (`seen_points`). About the observed points' spacing (their 90th-percentile
-nearest-neighbour distance is 0.018-0.027 on the val crops), a third of a 16^3 grid cell."""
+nearest-neighbour distance in canonical units: median 0.020, 5th-95th percentile 0.015-0.025 over every sixth
+val crop of data/legau_small, 96 crops), a third of a 16^3 grid cell."""
 
 
 def nearest(p, q, chunk: int = 512) -> tuple[np.ndarray, np.ndarray]:

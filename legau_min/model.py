@@ -47,8 +47,8 @@ Choices the paper leaves open, decided here (each is repeated where it is implem
   into planes of their own (`ObservedPlanes`, after ConvONet), added to the decoded ones, so that the field reads
   this instance and not only its category's average (data_samples/results/field.md). Opacity learns `opacity_gain` (10) times faster than the other attributes, and colours are
   residuals around the observed points' mean colour (`colour_from_points`); each point's image feature is extended
-  by its pixel's colour (`point_rgb`). Without the first two, short runs faded to an empty field and every field
-  was one dark grey (data_samples/results/loss_balance.md).
+  by its pixel's colour (`point_rgb`). Without the first two, short runs faded to an empty field
+  (data_samples/results/shipped_model.md, "The collapse") and every field was one dark grey (README, "Deviations").
 - Text: `text_mode="cross1"` is the paper's cross-attention to a single text token (degenerate: with one
   key the softmax is 1 and every token receives the same vector); "cross" attends to all T prompt
   embeddings; "adaln" (default) modulates every sub-layer by a scale, shift and gate computed from the
@@ -944,8 +944,8 @@ class LEGAU(nn.Module):
     no_grad and stays in eval mode; its features can also be passed precomputed as `image_features`
     (B, C_img, H', W') to skip it (they can be cached: the encoder never changes).
     With `point_rgb` each point's image feature is extended by the crop's colour at its pixel (3 numbers): the
-    paper's DINOv2 features carry colour, the small stand-in CNN explains only about half of it (a ridge probe:
-    held-out R^2 0.51), and the field's Gaussians can learn their colours only from what the
+    paper's DINOv2 features carry colour, the small stand-in CNN's features carry less of it (it was pretrained for masks,
+    NOCS and category, not colour), and the field's Gaussians can learn their colours only from what the
     tokens carry. With `colour_from_points` the Gaussians' colours are residuals around the points' mean
     observed colour: the first model, without it, learned one dark grey for every object (README, "Deviations from the paper").
     With use_text the category reaches the network only through the text embedding; the size residual
@@ -1016,7 +1016,8 @@ class LEGAU(nn.Module):
         (`LossWeights.render_to_trunk`, see losses.py). The learnable planes enter the trunk as tokens, so their
         share of the rendered gradient is scaled with the trunk's.
         field_rows: decode the Gaussians of the first field_rows samples only (None: all B). Training uses it: the
-        decoder is a third of the step at B = 16, and its losses need only a few samples per step.
+        decoder's cost grows with the samples (8 of them: 42-46 ms of a 340 ms step, step_cost.md), and its losses
+        need only a few samples per step.
         Returns a LEGAUOutput (shapes in its definition; the Gaussians have field_rows rows when it is given)."""
         t = self.tokens(batch, image_features)  # the embeddings, assembled into one sequence
         x = t.sequence

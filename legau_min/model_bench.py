@@ -7,7 +7,7 @@ For each preset (tiny at batch 2, small at batch 16 by default) on a synthetic b
   (process time summed over threads; on a shared machine wall time grows with other jobs, CPU time less);
 - memory: the bytes the forward pass saves for backward (every distinct tensor storage handed to autograd,
   counted once: the activation memory of a training step), the parameter bytes, and the process's peak
-  resident memory after the preset's runs (it includes the Python interpreter and torch, about 0.3 GB);
+  resident memory after the preset's runs (it includes the Python interpreter and torch: 222 MiB after `import torch, legau_min.model` alone);
 - a profile: the median forward wall time of each component (module hooks), and the operators that take
   the most CPU time in one forward+backward step (torch.profiler).
 The thread count is set with --threads (torch.set_num_threads) and printed with every figure.
@@ -27,13 +27,14 @@ import torch
 from .devices import (
     add_device_arg,
     batch_to,
+    default_threads,
     describe,
     peak_memory_bytes,
     reset_peak_memory,
     resolve_device,
     synchronize,
 )
-from .errors import ArgumentParser
+from .errors import ArgumentParser, check_int
 from .files import atomic_write
 from .model import LEGAU, Config
 from .variants import build_model
@@ -229,7 +230,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = ArgumentParser(prog="python -m legau_min bench-model", description=__doc__.split("\n")[0])
     ap.add_argument("--presets", default="tiny,small", help="comma-separated presets (tiny, small, paper)")
     ap.add_argument("--batch", type=int, default=None, help="batch size for every preset (default: tiny 2, small 16)")
-    ap.add_argument("--threads", type=int, default=2, help="torch.set_num_threads (default 2, the machine's cores)")
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch.set_num_threads (default: the machine's usable cores, at most 4, as train uses)")  # fmt: skip
     ap.add_argument("--steps", type=int, default=5, help="timed steps per measurement (median reported)")
     ap.add_argument("--image-encoder", default=None, help="encoder weights (default: the shipped file, else random)")
     ap.add_argument("--no-ops", action="store_true", help="skip the torch.profiler operator table")
@@ -237,6 +239,9 @@ def main(argv: list[str] | None = None) -> int:
     add_device_arg(ap)
     args = ap.parse_args(argv)
     device = resolve_device(args.device)
+    if args.threads is None:
+        args.threads = default_threads()
+    check_int(args.threads, "--threads", 1)
     torch.set_num_threads(args.threads)
     enc = args.image_encoder
     if enc is None:

@@ -46,7 +46,8 @@ from .refine import refine_arg
 MIN_POINTS = 16  # fewest valid depth pixels in the mask that a prediction is attempted from
 MAX_DEPTH_M = 10.0  # a median depth above this inside the mask is not in metres (millimetres, most likely)
 MAX_PP_SIDES = 4.0  # a crop's principal point farther than this many crop sides from its centre: a full-frame K
-MAX_CROP_RATIO = 4.0  # crop side / mask-box side above this warns (training crops: median 1.5, at most 2.9)
+MAX_CROP_RATIO = 4.0  # crop side / mask-box side above this warns (training crops: median 1.49, 10th-90th
+# percentile 1.28-1.83, data_samples/results/your_own_data.md)
 
 
 @dataclass

@@ -5,7 +5,8 @@ and is never exact, colour and depth come from two registered sensors, and struc
 depth has holes, most of all along object edges. A mask that bleeds by 3 px or slips by 1 px adds only a few
 per cent of its pixels, but they lie on whatever is behind the object (a wall, the table), tens of centimetres
 away; the translation is a residual around the points' centroid and the pose head max-pools over the points, so
-those few far points moved the translation by 3-7 cm and doubled a can's size, silently. The training crops
+those few far points moved the translation by 3.4-5.1 cm (median over 27 frames) and inflated the size by up to
+177 %, silently (data_samples/results/real_frames.md, measured with the template model). The training crops
 have exact masks, so the network never learned to ignore them.
 
 So a frame's mask pixels pass four rules, and the report says how many each one dropped:
@@ -21,10 +22,10 @@ So a frame's mask pixels pass four rules, and the report says how many each one 
    step across the contact at most the jump) and lies wholly (its 95th percentile) no farther than that is part
    of it (a thin part cut off from the interior, such as a handle); any other pixel stays only where an object
    pixel within EDGE_BAND_PX + 1 px in the image lies at its depth within half the jump (the table at the
-   contact line), and goes otherwise (the wall or the table behind the silhouette). A few such points are enough to do harm: 228 bled pixels (2.5 %
-   of a bottle's mask, 11 of them on the wall) moved its translation by 3.5 cm and its size by 70 %.
-   The model was trained on whole masks, so the rim must stay: dropping it (an eroded mask) moved clean poses
-   by up to 2.4 cm;
+   contact line), and goes otherwise (the wall or the table behind the silhouette). A few such points are enough to do harm
+   (notebook 09, section 9: a ring bled by a few pixels, one point in seven, moves a mug by 5 cm). The model was
+   trained on whole masks, so the rim must stay: an eroded mask is the rim dropped, and what that costs is in
+   real_frames.md's eroded rows;
 3. **depth outlier**: inside the band, the valid pixels are split into depth-connected regions (4-neighbours,
    the same jump); the largest is the object, and every other region joins it, largest first, while the points
    of the union still fit in a box no larger than the category can be (its largest diagonal, times SIZE_SLACK)
@@ -40,7 +41,8 @@ So a frame's mask pixels pass four rules, and the report says how many each one 
    of the mug's size; a blob of background does not.
    (For a thin or tiny object, whose band would hold most of it, the band is not treated apart.)
 4. **support plane**: what rules 2 and 3 keep of the band includes the table where the object stands on it: those
-   pixels lie at the object's own depth, and a mask dilated by 3 px inflated sizes by 21-30 % with them. The
+   pixels lie at the object's own depth and inflate the size of a dilated mask (with this rule 259 of the 270 frame
+   scores within the targets' range meet the bar, against 252 with rules 1-3: real_frames.md). The
    valid frame pixels in a ring RING_PX outside the mask (beyond any bleed or slip the filter allows for) are the
    background beside the object; RANSAC (PLANE_TRIALS fixed-seed trials) fits up to two planes to them (the
    table, the wall), each holding at least PLANE_MIN of the ring pixels no plane before it holds, and a tenth of
@@ -52,7 +54,7 @@ So a frame's mask pixels pass four rules, and the report says how many each one 
    of 300, and 0.0075 lost a clean frame.
 
 The thresholds were measured on rendered frames with a table and a wall (`bench-robust`;
-data_samples/results/robust.md).
+data_samples/results/real_frames.md, its table robust.md).
 """
 
 from __future__ import annotations

@@ -5,7 +5,7 @@
   splat.py follows: pixel centres at i + 0.5, w-first quaternions, linear scales, eps2d 0.3 px^2,
   the 3.33-sigma boxes, alpha < 1/255 skipped, the 1e-4 transmittance stop, premultiplied colours plus
   T * background, expected depth. So both give the same images and gradients within float tolerance
-  (tests/test_splat_gsplat.py checks it on a GPU); gsplat is what the paper preset needs on a GPU (K = 131,072
+  (tests/test_devices.py checks it on a GPU); gsplat is what the paper preset needs on a GPU (K = 131,072
   Gaussians at 518 px is far beyond a pure-torch pair list).
 
 gsplat compiles its CUDA code on first use (minutes) and has no CPU path: asking for it without CUDA, or

@@ -16,11 +16,13 @@ Choices the paper leaves open (or that a CPU forces), decided here:
   `field_samples` samples of each (randomly drawn) batch are decoded for the 3D terms against the true surface
   (losses.shape_losses; not in the paper, which supervises the field by rendering alone), and the first
   `render_objects` of those are splatted, each from `render_views` of its instance's supervision views drawn at
-  random (the paper samples 4 of 42 views of every object). The decoder is a third of the step at 16 samples.
+  random (the paper samples 4 of 42 views of every object). Decoding costs: 8 samples' Gaussians took 42-46 ms of
+  a 340 ms step (data_samples/results/step_cost.md), so all 16 would be about a quarter of it.
 - The feature loss reaches the Gaussians' geometry and opacity (gsplat's behaviour, one splat of
   [rgb, features] per view) unless `LossWeights.feature_grad_to_geometry` is False, which costs a second
-  splat with detached geometry (Feature 3DGS's behaviour); the default here is True because the second splat
-  would nearly double the step (see `bench-train`).
+  splat with detached geometry (Feature 3DGS's behaviour); the default here is True: one splat serves the colour
+  and feature losses, and a second would add its forward and backward to every step (`bench-train` times the
+  phases).
 - The loss balance (`LossWeights`, measured by `bench-train --grad-shares`): the rendered terms' gradient enters
   the shared trunk scaled by `render_to_trunk` (0.01; the Gaussian decoder gets all of it), the 3D terms' by
   `shape_to_trunk` (0.01: at 0.1 both pose and shape were worse on val, data_samples/results/field.md), and the decoder's gradient is
@@ -465,8 +467,8 @@ def clip_gradients(model: LEGAU, tc: TrainConfig) -> dict:
 
     With `clip_per_branch` the Gaussian decoder's gradient is clipped to `grad_clip` on its own and everything
     else (trunk, heads, planes) on its own: a large rendered gradient in the decoder then no longer shrinks the
-    pose step (with one global norm, the first model's norm stayed above the clip on every step, so every
-    step was scaled down about 5 times).
+    pose step (with one global norm, the version-2 model's norm stayed above the clip on every step, which scaled
+    the trunk's gradient by 0.28 on average: data_samples/results/loss_balance.md).
     """
     clip = tc.grad_clip if tc.grad_clip > 0 else float("inf")
     field_p = _params_of(model, FIELD_MODULES)

@@ -10,7 +10,7 @@ what the study found (data_samples/results/):
 
 - `nocs_from_field` (`SecondPassNOCSHead`): a second NOCS pass reads the decoded planes at each point's first estimate
   and corrects it. Screened at 1,200 steps on val, two seeds (couplings.md, screening_1200.md): 5deg2cm -1.0 points
-  against the shipped recipe, within both intervals; two seeds of one arm differ by 7.5 to 9.2 points.
+  against the recipe that shipped then (today's `template` arm), within both intervals; two seeds of one arm differ by 7.5 to 9.2 points.
 - `nocs_second_pass` (`SecondPassNOCSHead`): its control, the same second pass fed the first estimate instead of the
   field: -2.2 points. Its laptop gain (+3.6) equals nocs_from_field's, so that gain is the extra pass, not the field.
 - `pose_reads_field` (`FieldPoseHead`): the pose head also reads the decoded planes at 4^3 centres of the whole cube,

@@ -273,3 +273,28 @@ def test_training_crops_with_real_masks_keep_the_truth_exact(tmp_path):
     assert torch.allclose(got, want, atol=1e-6)
     with pytest.raises(ValueError, match="mask_artefacts is a fraction"):
         data.DataConfig(mask_artefacts=1.5)
+
+
+def test_make_samples_replaces_the_folder_only_once_the_new_one_is_complete(tmp_path, monkeypatch):
+    """A make-samples that fails (here: the disk fills) leaves the committed samples as they were, and no stray
+    folder; one that succeeds replaces them."""
+    out = tmp_path / "legau_samples"
+    out.mkdir()
+    (out / "old.txt").write_text("the committed samples")
+
+    def full_disk(target, *a, **k):
+        raise data.UserError("the disk is full")
+
+    monkeypatch.setattr(data, "make_dataset", full_disk)
+    with pytest.raises(data.UserError, match="disk is full"):
+        data.make_samples_main(["--out", str(out)])
+    assert (out / "old.txt").read_text() == "the committed samples" and sorted(tmp_path.iterdir()) == [out]
+
+    def tiny(target, *a, **k):
+        target.mkdir()
+        (target / "new.txt").write_text("new")
+        return {"out": str(target), "train": 1, "val": 1, "seconds": 0.0}
+
+    monkeypatch.setattr(data, "make_dataset", tiny)
+    assert data.make_samples_main(["--out", str(out)]) == 0
+    assert sorted(p.name for p in out.iterdir()) == ["new.txt"] and sorted(tmp_path.iterdir()) == [out]
