@@ -294,13 +294,15 @@ def run_job(job: dict) -> dict:
                          model=dict(s["model"]), weights=LossWeights(**s.get("weights", {})), **s["train"])  # fmt: skip
         res = train(tc, resume=last.exists(), log=log, overwrite=not last.exists())  # no last.pt: start afresh
         wall += time.perf_counter() - t0
-        (folder / "wall_s.json").write_text(json.dumps({"wall_s": wall}))  # a resumed run adds to it
+        with atomic_write(folder / "wall_s.json", "w") as f:  # a resumed run adds to it; a kill leaves the old one
+            json.dump({"wall_s": wall}, f)
         if res["budget_stop"] or res["interrupted"]:
             return {"name": job["name"], "status": "unfinished"}
         val = res["val"]
     else:
         val = json.loads((folder / "val.json").read_text()) if (folder / "val.json").exists() else None
-    (folder / "val.json").write_text(json.dumps(val))
+    with atomic_write(folder / "val.json", "w") as f:
+        json.dump(val, f)
     blob = read_checkpoint(last)
     t1 = time.perf_counter()
     r = score_checkpoint(last, s["test_data"], split=s.get("split", "test"))
@@ -949,10 +951,12 @@ def adopt(jobs: list[dict], specs: list[str]) -> None:
         if (folder / "job.json").exists():
             continue  # adopted (or run) before: --resume goes on from it
         folder.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(path, folder / "last.pt")
-        with atomic_write(folder / "job.json", "w") as f:
+        with open(path, "rb") as src, atomic_write(folder / "last.pt") as dst:  # whole or not at all
+            shutil.copyfileobj(src, dst)
+        with atomic_write(folder / "adopted_from.txt", "w") as f:
+            f.write(f"{Path(path).resolve()}\n")
+        with atomic_write(folder / "job.json", "w") as f:  # last: job.json marks the folder as a run of the study
             json.dump({**j["settings"]}, f, indent=1)
-        (folder / "adopted_from.txt").write_text(f"{Path(path).resolve()}\n")
 
 
 def _check_folders(jobs: list[dict], resume: bool, overwrite: bool) -> list[dict]:
