@@ -470,17 +470,15 @@ def val_log(folder: Path) -> tuple[list[dict], int | None]:
     carries (an exported file's train_log). The runs an ablation trains validate once, at the end (val_every 0); an
     adopted run (a shipped or length-study run) may have logged one every 500 steps: the curve the val figure draws."""
     from .checkpoints import read_checkpoint
-    from .runs import read_log
+    from .runs import val_records
 
     last = folder / "last.pt"
     if not last.exists():
         return [], None  # a derived arm: it scores another arm's checkpoint
     blob = read_checkpoint(last)
     origin = folder / "adopted_from.txt"
-    logs = [folder / "log.jsonl"] + ([Path(origin.read_text().strip()).parent / "log.jsonl"] if origin.exists() else [])
-    log = next((read_log(f) for f in logs if f.exists()), None) or blob.get("train_log") or []
-    by_step = {e["step"]: e for e in log if e.get("kind") == "val" and e["step"] <= blob["step"]}  # a resume's repeat
-    return [by_step[k] for k in sorted(by_step)], (blob.get("train_config") or {}).get("val_samples")
+    origins = [Path(origin.read_text().strip()).parent / "log.jsonl"] if origin.exists() else []
+    return val_records(folder, blob, origins), (blob.get("train_config") or {}).get("val_samples")
 
 
 def summarise(study: dict, runs: Path) -> dict:
@@ -498,14 +496,14 @@ def summarise(study: dict, runs: Path) -> dict:
             val = r.get("val")
             if val is None and vals and vals[-1]["step"] == r.get("step") and n_val == study["val_samples"]:
                 val = vals[-1]["metrics"]  # an adopted run: its own end-of-run validation, from its log
-            wall = r.get("wall_s")
+            wall = r.get("wall_s")  # this machine's seconds in run_job; a run killed mid-way loses its killed part
             if (f / "adopted_from.txt").exists() and wall is not None and r.get("train_s") is not None:
                 wall += r["train_s"]  # trained elsewhere: its training seconds, then the scoring here
             overall = r["overall"]
             if not decoder_trains(name):  # the decoder is built but never trained: its renders score nothing
                 overall = {key: v for key, v in overall.items() if key not in FIELD_METRICS}
             per_seed[str(k)] = {"overall": overall, "per_category": cats, "wall_s": wall,
-                                "step_s": r.get("step_s"), "val": val,
+                                "train_s": r.get("train_s"), "step_s": r.get("step_s"), "val": val,
                                 "val_curve": [[e["step"], e["metrics"]["5deg2cm"]] for e in vals],
                                 "refine_s_per_crop": r.get("refine_s_per_crop")}  # fmt: skip
             with np.load(f / "samples.npz") as z:
@@ -517,8 +515,8 @@ def summarise(study: dict, runs: Path) -> dict:
         mean, std = {}, {}
         for k in keys:
             mean[k], std[k] = _mean_std([r["overall"].get(k) for r in runs_])
-        for k in ("wall_s", "step_s", "refine_s_per_crop"):
-            if runs_[0].get(k) is not None:
+        for k in ("wall_s", "train_s", "step_s", "refine_s_per_crop"):
+            if all(r.get(k) is not None for r in runs_):
                 mean[k], std[k] = _mean_std([r[k] for r in runs_])
                 mean[k + "_median"] = float(np.median([r[k] for r in runs_]))  # robust to one run on a loaded machine
         cat_mean, cat_std = {}, {}
@@ -587,23 +585,23 @@ def format_markdown(summary: dict) -> str:
                 f"have no score yet ({', '.join(summary['missing'])}); `ablate --resume` with the same options "
                 "continues them, and the tables below hold the finished runs only.", ""]
                if summary.get("missing") else []),
-             "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step (training) and wall (train "
-             "and score; an adopted run: its training elsewhere, then the scoring) are the median run's; no field "
-             "metrics where the decoder never trains.",
+             "Mean ± std over seeds (ddof 1), percent; the front columns are 10deg5cm; s/step and training (the "
+             "checkpoint's training seconds, summed over resumes, validation and scoring excluded; the basis of an "
+             "equal wall-clock comparison) are the median run's; no field metrics where the decoder never trains.",
              "", "| arm | seeds | 10deg5cm | 5deg2cm | IoU75 | VUS@10deg5cm | VUS@5deg2cm | camera | laptop "
-             "| mug (handle visible) | silhouette IoU | PSNR (dB) | s/step | wall (min) |", "|" + "---|" * 14]  # fmt: skip
+             "| mug (handle visible) | silhouette IoU | PSNR (dB) | s/step | training (min) |", "|" + "---|" * 14]  # fmt: skip
     for name, a in arms.items():
         m, s, cm, cs = a["mean"], a["std"], a["per_category_mean"], a["per_category_std"]
         fronts = [_pm(cm[g], cs[g], "10deg5cm") if g in cm else "" for g in FRONTS]
         sil = _pm(m, s, "silhouette_iou")
         psnr = "" if math.isnan(m.get("psnr_masked", float("nan"))) else f"{m['psnr_masked']:.2f}"
         step = f"{m['step_s_median']:.2f}" if "step_s_median" in m else ""
-        wall = f"{m['wall_s_median'] / 60:.1f}" if "wall_s_median" in m else ""
+        trained = f"{m['train_s_median'] / 60:.1f}" if "train_s_median" in m else ""
         label = name if a.get("steps", c["steps"]) == c["steps"] else f"{name} ({a['steps']:,} steps)"
         lines.append(f"| {label} | {len(a['seeds'])} | {_pm(m, s, '10deg5cm')} | {_pm(m, s, '5deg2cm')} | "
                      f"{_pm(m, s, 'IoU75')} | {_pm(m, s, 'VUS@10deg5cm')} | {_pm(m, s, 'VUS@5deg2cm')} | "
                      f"{' | '.join(fronts)} | {sil} | {psnr} | "
-                     f"{step} | {wall} |")  # fmt: skip
+                     f"{step} | {trained} |")  # fmt: skip
     if any("groups" in a for a in arms.values()):
         lines += ["", "5deg2cm per group (mean ± std over seeds, percent; each group's mean over its categories):", "",
                   "| arm | " + " | ".join(GROUPS) + " |", "|" + "---|" * (len(GROUPS) + 1)]  # fmt: skip

@@ -114,6 +114,18 @@ def read_log(path) -> list[dict]:
     return out
 
 
+def val_records(folder, blob: dict, origins=()) -> list[dict]:
+    """A run's validations during training, [{"kind": "val", "step", "metrics", ...}, ...] by step: the records of
+    the first log that exists of FOLDER/log.jsonl and `origins` (the log.jsonl of the folder an adopted run came
+    from), else those its checkpoint `blob` carries (an exported file's train_log). A step logged twice (a resume
+    after a kill repeats the steps since the last save) counts once, the later record; steps past the
+    checkpoint's (validations the kill's lost steps made) are dropped."""
+    logs = [Path(folder) / "log.jsonl", *map(Path, origins)]
+    log = next((read_log(f) for f in logs if f.exists()), None) or blob.get("train_log") or []
+    by_step = {e["step"]: e for e in log if e.get("kind") == "val" and e["step"] <= blob["step"]}
+    return [by_step[k] for k in sorted(by_step)]
+
+
 def plot_training_curves(log: list[dict], path) -> None:
     """Loss terms (log scale) and validation metrics against the step, written atomically to `path` (PNG).
 

@@ -77,6 +77,7 @@ def read_run(folder: Path, arm: str, n: int) -> dict:
     checkpoint ran N steps of the arm's model."""
     from .checkpoints import ADDED_SWITCHES, read_checkpoint
     from .model import FIELD_CONFIG
+    from .runs import val_records
 
     ckpt = run_checkpoint(folder)
     blob = read_checkpoint(ckpt)
@@ -100,9 +101,7 @@ def read_run(folder: Path, arm: str, n: int) -> dict:
     val = {k: res["overall"][k] for k in VAL_KEYS}
     val.update({f"5deg2cm {c}": res["per_category"][c]["5deg2cm"] for c in FRONTS if c in res["per_category"]})
     val["n"] = res["overall"]["n"]
-    log_file = folder / "log.jsonl"  # a run folder's log; an exported (adopted) checkpoint carries its own
-    log = [json.loads(x) for x in log_file.read_text().splitlines() if x.strip()] if log_file.exists() else None
-    curve = [[e["step"], e["metrics"]["5deg2cm"]] for e in log or blob.get("train_log") or [] if e.get("kind") == "val"]
+    curve = [[e["step"], e["metrics"]["5deg2cm"]] for e in val_records(folder, blob)]  # an adopted file: its train_log
     recipe = {k: tc.get(k) for k in RECIPE_KEYS}
     weights = {**ADDED_WEIGHTS, **(tc.get("weights") or {})}  # a file older than a weight trained with its old value
     if arm == "no_field":  # what only the field reads cannot change a no-field run

@@ -268,6 +268,7 @@ def test_resume_continues_a_half_finished_run_from_its_last_checkpoint(tiny_data
                      progress=False)  # fmt: skip
     train(tc, log=lambda *_: None, callback=stop, overwrite=True)
     assert read_checkpoint(run / "last.pt")["step"] == 2
+    first_call = read_checkpoint(run / "last.pt")["elapsed_s"]
     # the summary of a study stopped here says what is missing (the tables hold the finished runs only)
     study = json.loads((out / "ablation.json").read_text())["config"]
     assert write_outputs(study, out / "runs", out)["missing"] == ["full/seed0"]
@@ -280,6 +281,12 @@ def test_resume_continues_a_half_finished_run_from_its_last_checkpoint(tiny_data
     assert done.stat().st_mtime_ns == stamp  # the finished run is untouched
     assert "resumed" in (run / "train.out").read_text() and read_checkpoint(run / "last.pt")["step"] == 4
     assert json.loads((run / "result.json").read_text())["step"] == 4
+    # its training time is the checkpoint's, summed over both calls (wall_s.json knows only ablate's own calls)
+    blob = read_checkpoint(run / "last.pt")
+    seed = json.loads((out / "ablation.json").read_text())["arms"]["full"]["seeds"]["0"]
+    assert seed["train_s"] == pytest.approx(blob["elapsed_s"]) and blob["elapsed_s"] > first_call > 0
+    row = next(x for x in (out / "ablation.md").read_text().splitlines() if x.startswith("| full |"))
+    assert row.endswith(f"| {blob['elapsed_s'] / 60:.1f} |") and "training (min)" in (out / "ablation.md").read_text()
 
 
 def test_adopt_scores_a_run_trained_with_the_jobs_recipe_and_refuses_another(tiny_data, tmp_path):

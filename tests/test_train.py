@@ -594,3 +594,28 @@ def test_bench_train_compare_times_both_checkpoints_alternately(capsys, tiny_ckp
 
     ta, tb = (float(x) for x in re.findall(r"median ([0-9.]+) ms", line))
     assert float(re.search(r"ratio ([0-9.]+)", line).group(1)) == pytest.approx(ta / tb, abs=0.006)
+
+
+def test_val_records_count_a_resumes_repeated_step_once_and_fall_back_in_order(tmp_path):
+    """A kill after step 30's save loses steps 31-40 (their validation at 40 included); the resume redoes them
+    and validates at 40 again. The curve holds each step once (the later record) and nothing past the checkpoint;
+    without a log of its own a run reads its origin's, then its checkpoint's train_log."""
+    import json
+
+    from legau_min.runs import val_records
+
+    def val(step, x):
+        return {"kind": "val", "step": step, "metrics": {"5deg2cm": x}}
+
+    run, origin = tmp_path / "run", tmp_path / "origin"
+    run.mkdir(), origin.mkdir()
+    lines = [val(20, 0.1), {"kind": "train", "step": 30}, val(40, 0.2), val(40, 0.3), val(60, 0.4), val(80, 0.5)]
+    (run / "log.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + '\n{"kind": "va')  # a torn last line
+    got = val_records(run, {"step": 60, "train_log": [val(10, 0.9)]})
+    assert [(e["step"], e["metrics"]["5deg2cm"]) for e in got] == [(20, 0.1), (40, 0.3), (60, 0.4)]
+    (origin / "log.jsonl").write_text(json.dumps(val(50, 0.7)))
+    bare = tmp_path / "bare"
+    bare.mkdir()
+    assert val_records(bare, {"step": 60}, [origin / "log.jsonl"]) == [val(50, 0.7)]
+    assert val_records(bare, {"step": 60, "train_log": [val(10, 0.9)]}) == [val(10, 0.9)]
+    assert val_records(bare, {"step": 60}) == []
