@@ -697,8 +697,9 @@ def plot_summary(summary: dict, path) -> None:
         ax.axhline(0, color="k", lw=0.8)
         ax.set_title(f"{m}: arm minus full")
         ax.set_ylabel("points")
-        if len(names):
-            ax.legend(fontsize=7, loc="lower left")
+    handles, labels = axes[len(panels)].get_legend_handles_labels()
+    if handles:  # one legend for the row of differences, below it: inside a panel it hid an arm's interval
+        fig.legend(handles, labels, loc="outside lower center", ncol=len(handles), fontsize=9)
     for ax in axes[len(panels) + len(DELTA_METRICS) :]:
         ax.set_visible(False)
     c = summary["config"]
