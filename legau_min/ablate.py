@@ -609,6 +609,14 @@ def format_markdown(summary: dict) -> str:
             if "groups" in a:
                 cells = [_pm(a["groups"][g], a["groups_std"][g], "5deg2cm") for g in GROUPS]
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    base = arms.get("full", {}).get("mean", {}).get("train_s_median")
+    longer = [
+        (n, a) for n, a in arms.items() if a.get("steps", c["steps"]) != c["steps"] and "train_s_median" in a["mean"]
+    ]
+    if base and longer:  # the equal wall-clock arms: how much of full's training time their longer schedule took
+        lines += ["", "Training time against `full`'s (medians over seeds): " + "; ".join(
+            f"{n} ({a['steps']:,} steps) {a['mean']['train_s_median'] / 60:.1f} min against {base / 60:.1f}, "
+            f"{a['mean']['train_s_median'] / base:.2f} of it" for n, a in longer) + "."]  # fmt: skip
     curves = curves_of(summary)
     if curves:
         lines += ["", f"Val 5deg2cm during training ({c['val_samples']} val samples; the study's own runs validate "

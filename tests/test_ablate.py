@@ -163,6 +163,9 @@ def test_no_field_2x_trains_twice_the_steps_with_its_own_schedule(tiny_data, tmp
     assert json.loads((out / "runs" / "full" / "seed0" / "job.json").read_text())["steps"] == 3
     md = (out / "ablation.md").read_text()
     assert "| no_field_2x (6 steps) | 1 |" in md and "| full | 1 |" in md
+    # the equal wall-clock comparison, stated: its training seconds against full's, from the two checkpoints
+    t2x, t1x = blob["elapsed_s"], read_checkpoint(out / "runs" / "full" / "seed0" / "last.pt")["elapsed_s"]
+    assert (f"no_field_2x (6 steps) {t2x / 60:.1f} min against {t1x / 60:.1f}, {t2x / t1x:.2f} of it") in md
 
 
 def test_bad_study_options_are_named(tiny_data, tmp_path):
