@@ -238,7 +238,7 @@ def test_a_tiny_study_writes_the_schema_and_resume_skips_finished_runs(tiny_data
     assert {p: p.stat().st_mtime_ns for p in runs.glob("*/seed*/result.json")} == stamps
     with pytest.raises(BadInput, match="already holds a run"):
         main(argv)
-    with pytest.raises(BadInput, match="stale run of other settings"):
+    with pytest.raises(BadInput, match=r"stale run of other settings \(steps: 3 vs 4"):  # it names the setting
         main([*argv[:-4], "--steps", "4", "--val-samples", "2", "--resume"])
     # screening on val, under another name: the same runs are stale for it (the split is part of a job)
     with pytest.raises(BadInput, match="stale run of other settings.*split"):
