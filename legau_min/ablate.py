@@ -175,6 +175,11 @@ MIN_INSTANCES = 5  # fewer test instances in a category: its interval is (nearly
 BOOTSTRAP_SEED = 0
 
 # The paper's Table 2 (LEGAU), 10deg5cm in points: (dataset, full, without). Its printed percentages are relative.
+PAIRS = (("tokens_only", "no_field"), ("full_refine10", "no_field"))
+"""The differences a study reports beside "arm minus full" when it has both arms: what 192 more learned tokens add
+(the plane tokens without the field's losses), and what the field offers at test time against a network that has
+none (refinement). Written as "ARM - BASE", with the same intervals and groups as the deltas."""
+
 PAPER_TABLE2 = {
     "no_field": ("HouseCat6D", 57.4, 52.0),
     "no_semantic": ("HouseCat6D", 57.4, 55.1),
@@ -532,19 +537,9 @@ def summarise(study: dict, runs: Path) -> dict:
                       "per_category_mean": cat_mean, "per_category_std": cat_std,
                       "groups": {g: {m: v[0] for m, v in d.items()} for g, d in groups.items()},
                       "groups_std": {g: {m: v[1] for m, v in d.items()} for g, d in groups.items()}}  # fmt: skip
-    deltas = {}
-    if samples.get("full"):
-        for name in arms:
-            if name == "full" or not samples[name]:
-                continue
-            a, f = samples[name], samples["full"]
-            d = {m: paired_bootstrap(instance_rates(a, m), instance_rates(f, m)) for m in DELTA_METRICS}
-            d["seeds"] = {m: seed_bootstrap(a, f, m) for m in DELTA_METRICS}
-            d["fronts"] = {g: {m: paired_bootstrap(instance_rates(a, m, g), instance_rates(f, m, g))
-                               for m in DELTA_METRICS} for g in GROUPS}  # fmt: skip
-            d["fronts_seeds"] = {g: {m: seed_bootstrap(a, f, m, g) for m in DELTA_METRICS} for g in GROUPS}
-            d["real"] = {m: is_real(d[m], d["seeds"][m]) for m in DELTA_METRICS}
-            deltas[name] = d
+    deltas = {name: difference(samples[name], samples["full"]) for name in arms
+              if name != "full" and samples[name] and samples.get("full")}  # fmt: skip
+    pairs = {f"{a} - {b}": difference(samples[a], samples[b]) for a, b in PAIRS if samples.get(a) and samples.get(b)}
     small = []
     if any(samples.values()):
         first = next(x for x in samples.values() if x)[0]
@@ -553,7 +548,21 @@ def summarise(study: dict, runs: Path) -> dict:
                  if len(np.unique(inst[cat == c])) < MIN_INSTANCES]  # fmt: skip
     missing = [f"{name}/seed{k}" for name, seeds in study["seeds"].items() for k in seeds
                if str(k) not in arms.get(name, {}).get("seeds", {})]  # fmt: skip
-    return {"config": study, "arms": arms, "deltas": deltas, "small_categories": small, "missing": missing}
+    return {"config": study, "arms": arms, "deltas": deltas, "pairs": pairs, "small_categories": small,
+            "missing": missing}  # fmt: skip
+
+
+def difference(a: list[dict], base: list[dict]) -> dict:
+    """Arm a minus `base` (each a list of per-seed sample arrays): for every DELTA_METRICS the pooled instance
+    interval, under "seeds" the one that resamples seeds too, under "fronts" / "fronts_seeds" both per GROUPS, and
+    under "real" whether both intervals exclude 0 (`is_real`)."""
+    d = {m: paired_bootstrap(instance_rates(a, m), instance_rates(base, m)) for m in DELTA_METRICS}
+    d["seeds"] = {m: seed_bootstrap(a, base, m) for m in DELTA_METRICS}
+    d["fronts"] = {g: {m: paired_bootstrap(instance_rates(a, m, g), instance_rates(base, m, g))
+                       for m in DELTA_METRICS} for g in GROUPS}  # fmt: skip
+    d["fronts_seeds"] = {g: {m: seed_bootstrap(a, base, m, g) for m in DELTA_METRICS} for g in GROUPS}
+    d["real"] = {m: is_real(d[m], d["seeds"][m]) for m in DELTA_METRICS}
+    return d
 
 
 def _doc(name: str) -> str:
@@ -634,11 +643,13 @@ def format_markdown(summary: dict) -> str:
               "mug (handle visible) 5deg2cm | occluded 5deg2cm | unoccluded 5deg2cm |",
               "|" + "---|" * (2 + len(DELTA_METRICS) + len(GROUPS))]  # fmt: skip
     for name, d in summary["deltas"].items():
-        seeds = d.get("seeds", {})
-        cells = [_delta(d[m], seeds.get(m)) for m in DELTA_METRICS]
-        cells += [_delta(d["fronts"][g]["5deg2cm"], d.get("fronts_seeds", {}).get(g, {}).get("5deg2cm"))
-                  if g in d["fronts"] else "" for g in GROUPS]  # fmt: skip
-        lines.append(f"| {name} | {arms[name]['doc']} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {arms[name]['doc']} | " + " | ".join(_delta_cells(d)) + " |")
+    if summary.get("pairs"):
+        lines += ["", "Other pairs, arm minus base (`ablate.PAIRS`; the same intervals):", "",
+                  "| arm - base | " + " | ".join(DELTA_METRICS) + " | " + " | ".join(f"{g} 5deg2cm" for g in GROUPS)
+                  + " |", "|" + "---|" * (1 + len(DELTA_METRICS) + len(GROUPS))]  # fmt: skip
+        for name, d in summary["pairs"].items():
+            lines.append(f"| {name} | " + " | ".join(_delta_cells(d)) + " |")
     if any(k in summary["deltas"] for k in PAPER_TABLE2):
         lines += ["", "Beside the paper's Table 2 (10deg5cm, points; the paper's datasets and scale, ours in miniature):",
                   "", "| ablation | paper: dataset, full -> without | paper: difference | here: difference [95 % interval] |",
@@ -648,6 +659,14 @@ def format_markdown(summary: dict) -> str:
                 lines.append(f"| {name} | {ds}: {full} -> {without} | {without - full:+.1f} | "
                              f"{_delta(summary['deltas'][name]['10deg5cm'])} |")  # fmt: skip
     return "\n".join(lines) + "\n"
+
+
+def _delta_cells(d: dict) -> list[str]:
+    """One row of a differences table: DELTA_METRICS overall, then 5deg2cm per GROUPS (`difference`'s layout)."""
+    seeds = d.get("seeds", {})
+    cells = [_delta(d[m], seeds.get(m)) for m in DELTA_METRICS]
+    return cells + [_delta(d["fronts"][g]["5deg2cm"], d.get("fronts_seeds", {}).get(g, {}).get("5deg2cm"))
+                    if g in d["fronts"] else "" for g in GROUPS]  # fmt: skip
 
 
 def _delta(iv: list[float], seeds: list[float] | None = None) -> str:

@@ -373,3 +373,46 @@ def test_compare_scores_two_recipes_from_a_bundle_as_eval_and_the_bootstrap_do(t
     assert "IoU75: a " in capsys.readouterr().out
     with pytest.raises(BadInput, match="holds no arm 'c'; it holds a, b"):
         main(["--compare", str(tmp_path / "s.npz"), "c", "b"])
+
+
+def test_the_other_pairs_are_the_difference_of_their_two_arms(tmp_path):
+    """summary["pairs"]["tokens_only - no_field"]: the same statistics as the deltas, between two arms neither of
+    which is full; its centre is the difference of the two arms' pooled rates (equal samples per instance), by hand,
+    and a pair whose arm the study lacks is left out."""
+    from legau_min.ablate import METRICS, format_markdown, summarise
+
+    rng = np.random.default_rng(0)
+    cats = np.repeat(["camera", "mug"], 24)
+    inst = np.repeat(np.arange(12), 4)  # 6 instances per category, 4 samples each
+    seeds = {"full": [0, 1], "no_field": [0, 1], "tokens_only": [0, 1]}
+    rate = {"full": 0.6, "no_field": 0.4, "tokens_only": 0.7}  # each sample's chance of a 5deg2cm success
+    hits = {}
+    for arm, ks in seeds.items():
+        for k in ks:
+            ok = rng.random(48) < rate[arm]
+            hits[arm, k] = ok
+            f = tmp_path / arm / f"seed{k}"
+            f.mkdir(parents=True)
+            np.savez(f / "samples.npz", instance=inst, category=cats, occluded=np.zeros(48), handle_visible=np.ones(48),
+                     rot_deg=np.where(ok, 1.0, 20.0), trans_cm=np.full(48, 0.5), iou=np.full(48, 0.9))  # fmt: skip
+            row = dict.fromkeys(METRICS, 0.5)
+            (f / "result.json").write_text(json.dumps({"overall": row, "per_category": {"camera": row, "mug": row},
+                                                       "wall_s": 1.0, "train_s": 1.0, "step_s": 0.1, "step": 3}))  # fmt: skip
+    study = {"seeds": seeds, "steps": 3, "val_samples": 2, "batch_size": 16, "data": "d", "test_data": "t", "n_test": 48,
+             "split": "test", "resamples": 10_000, "bootstrap_seed": 0, "name": "ablation"}  # fmt: skip
+    s = summarise(study, tmp_path)
+    assert set(s["pairs"]) == {"tokens_only - no_field"}  # full_refine10 is not in this study
+    d = s["pairs"]["tokens_only - no_field"]
+
+    def pooled(arm, c):  # the category's success rate over every sample of both seeds
+        return np.mean([hits[arm, k][cats == c].mean() for k in (0, 1)])
+
+    want = np.mean([pooled("tokens_only", c) - pooled("no_field", c) for c in ("camera", "mug")])
+    assert d["5deg2cm"][1] == pytest.approx(want) and d["5deg2cm"][0] < want < d["5deg2cm"][2]
+    assert d["seeds"]["5deg2cm"][1] == pytest.approx(want) and set(d["fronts"]) >= {"camera", "occluded"}
+    assert d["fronts"]["camera"]["5deg2cm"][1] == pytest.approx(
+        pooled("tokens_only", "camera") - pooled("no_field", "camera")
+    )
+    assert d["real"]["5deg2cm"] and d["5deg2cm"][0] > 0 and d["seeds"]["5deg2cm"][0] > 0  # 0.7 against 0.4: real
+    line = next(x for x in format_markdown(s).splitlines() if x.startswith("| tokens_only - no_field |"))
+    assert f"{100 * want:+.1f} p[" in line
