@@ -625,7 +625,8 @@ def format_markdown(summary: dict) -> str:
     if base and longer:  # the equal wall-clock arms: how much of full's training time their longer schedule took
         lines += ["", "Training time against `full`'s (medians over seeds): " + "; ".join(
             f"{n} ({a['steps']:,} steps) {a['mean']['train_s_median'] / 60:.1f} min against {base / 60:.1f}, "
-            f"{a['mean']['train_s_median'] / base:.2f} of it" for n, a in longer) + "."]  # fmt: skip
+            f"{a['mean']['train_s_median'] / base:.2f} of it" for n, a in longer) + " (each run's own seconds, under "
+            "whatever ran beside it; `bench-train --compare` times two recipes' steps side by side)."]  # fmt: skip
     curves = curves_of(summary)
     if curves:
         lines += ["", f"Val 5deg2cm during training ({c['val_samples']} val samples; the study's own runs validate "
