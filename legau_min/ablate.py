@@ -16,7 +16,7 @@ Arms (ARMS, trained; DERIVED, scored from another arm's checkpoints at no traini
                   decoder never trains
     tokens_only   the same as no_render, under the name of the verdict's control: the plane tokens in the
                   attention, no decoder run, no field losses (full - tokens_only: what the field's losses add;
-                  tokens_only - no_field: what 192 more learned tokens add)
+                  tokens_only - no_field: what the 3 plane_res^2 plane tokens add as learned tokens, 192 in small)
     coupled       both trunk factors 0.1 instead of 0.01 (render_to_trunk, shape_to_trunk)
     no_field_2x   no_field trained for twice --steps, with its own schedule: the full arm's wall time at most
                   (equal wall-clock; a field step costs 2.1 to 2.6 no-field steps)
@@ -174,12 +174,13 @@ RESAMPLES = 10_000
 MIN_INSTANCES = 5  # fewer test instances in a category: its interval is (nearly) degenerate; the tables warn
 BOOTSTRAP_SEED = 0
 
-# The paper's Table 2 (LEGAU), 10deg5cm in points: (dataset, full, without). Its printed percentages are relative.
 PAIRS = (("tokens_only", "no_field"), ("full_refine10", "no_field"))
-"""The differences a study reports beside "arm minus full" when it has both arms: what 192 more learned tokens add
-(the plane tokens without the field's losses), and what the field offers at test time against a network that has
-none (refinement). Written as "ARM - BASE", with the same intervals and groups as the deltas."""
+"""The differences a study reports beside "arm minus full" when it has both arms: what the plane tokens add as
+learned tokens (3 plane_res^2 of them, 192 in `small`, without the field's losses), and what the field offers at test
+time against a network that has none (refinement). Written as "ARM - BASE", with the same intervals and groups as
+the deltas."""
 
+# The paper's Table 2 (LEGAU), 10deg5cm in points: (dataset, full, without). Its printed percentages are relative.
 PAPER_TABLE2 = {
     "no_field": ("HouseCat6D", 57.4, 52.0),
     "no_semantic": ("HouseCat6D", 57.4, 55.1),
@@ -554,8 +555,8 @@ def summarise(study: dict, runs: Path) -> dict:
 
 def difference(a: list[dict], base: list[dict]) -> dict:
     """Arm a minus `base` (each a list of per-seed sample arrays): for every DELTA_METRICS the pooled instance
-    interval, under "seeds" the one that resamples seeds too, under "fronts" / "fronts_seeds" both per GROUPS, and
-    under "real" whether both intervals exclude 0 (`is_real`)."""
+    interval, under "seeds" the one that resamples seeds too, under "fronts" / "fronts_seeds" both per GROUPS (each
+    interval [lo, mid, hi], fractions), and under "real" whether both intervals exclude 0 (`is_real`)."""
     d = {m: paired_bootstrap(instance_rates(a, m), instance_rates(base, m)) for m in DELTA_METRICS}
     d["seeds"] = {m: seed_bootstrap(a, base, m) for m in DELTA_METRICS}
     d["fronts"] = {g: {m: paired_bootstrap(instance_rates(a, m, g), instance_rates(base, m, g))
@@ -620,7 +621,7 @@ def format_markdown(summary: dict) -> str:
                 lines.append(f"| {name} | " + " | ".join(cells) + " |")
     base = arms.get("full", {}).get("mean", {}).get("train_s_median")
     longer = [
-        (n, a) for n, a in arms.items() if a.get("steps", c["steps"]) != c["steps"] and "train_s_median" in a["mean"]
+        (n, a) for n, a in arms.items() if a.get("steps", c["steps"]) > c["steps"] and "train_s_median" in a["mean"]
     ]
     if base and longer:  # the equal wall-clock arms: how much of full's training time their longer schedule took
         lines += ["", "Training time against `full`'s (medians over seeds): " + "; ".join(
@@ -718,6 +719,8 @@ def plot_summary(summary: dict, path) -> None:
             if not len(names) or any(v is None for v in ivs):
                 continue
             iv = 100 * np.asarray(ivs, np.float64).reshape(-1, 3)
+            if np.isnan(iv).all():
+                continue  # one seed per arm: no seed interval to draw (nor a legend entry for it)
             ax.errorbar(np.arange(len(names)) + dx, iv[:, 1], yerr=[iv[:, 1] - iv[:, 0], iv[:, 2] - iv[:, 1]],
                         fmt="o", color=colour, capsize=4, label=f"95 % interval: {label}")  # fmt: skip
         if len(names):

@@ -20,6 +20,7 @@ import json
 import signal
 import sys
 import time
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -114,7 +115,7 @@ def read_log(path) -> list[dict]:
     return out
 
 
-def val_records(folder, blob: dict, origins=()) -> list[dict]:
+def val_records(folder: Path | str, blob: dict, origins: Iterable[Path | str] = ()) -> list[dict]:
     """A run's validations during training, [{"kind": "val", "step", "metrics", ...}, ...] by step: the records of
     the first log that exists of FOLDER/log.jsonl and `origins` (the log.jsonl of the folder an adopted run came
     from), else those its checkpoint `blob` carries (an exported file's train_log). A step logged twice (a resume

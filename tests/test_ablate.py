@@ -416,3 +416,23 @@ def test_the_other_pairs_are_the_difference_of_their_two_arms(tmp_path):
     assert d["real"]["5deg2cm"] and d["5deg2cm"][0] > 0 and d["seeds"]["5deg2cm"][0] > 0  # 0.7 against 0.4: real
     line = next(x for x in format_markdown(s).splitlines() if x.startswith("| tokens_only - no_field |"))
     assert f"{100 * want:+.1f} p[" in line
+
+
+def test_the_time_column_and_line_read_training_seconds_not_wall():
+    """A hand-made summary whose wall and training seconds differ: the table's last column is the training
+    minutes (10.0, not the wall's 15.0) and the longer arm's line divides its training by full's (20 / 10 min)."""
+    from legau_min.ablate import format_markdown
+
+    def arm(steps, train_s, wall_s):
+        mean = {"10deg5cm": 0.9, "train_s_median": train_s, "wall_s_median": wall_s, "step_s_median": 0.1}
+        return {"doc": "d", "steps": steps, "seeds": {"0": {}}, "mean": mean, "std": {}, "per_category_mean": {},
+                "per_category_std": {}}  # fmt: skip
+
+    c = {"steps": 100, "batch_size": 16, "data": "d", "n_test": 6, "test_data": "t", "seeds": {"full": [0]},
+         "resamples": 10, "bootstrap_seed": 0, "val_samples": 2}  # fmt: skip
+    summary = {"config": c, "arms": {"full": arm(100, 600.0, 900.0), "no_field_2x": arm(200, 1200.0, 300.0)},
+               "deltas": {}, "small_categories": []}  # fmt: skip
+    md = format_markdown(summary)
+    row = next(x for x in md.splitlines() if x.startswith("| full |"))
+    assert row.endswith("| 0.10 | 10.0 |")
+    assert "no_field_2x (200 steps) 20.0 min against 10.0, 2.00 of it" in md

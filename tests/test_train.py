@@ -608,7 +608,8 @@ def test_val_records_count_a_resumes_repeated_step_once_and_fall_back_in_order(t
         return {"kind": "val", "step": step, "metrics": {"5deg2cm": x}}
 
     run, origin = tmp_path / "run", tmp_path / "origin"
-    run.mkdir(), origin.mkdir()
+    run.mkdir()
+    origin.mkdir()
     lines = [val(20, 0.1), {"kind": "train", "step": 30}, val(40, 0.2), val(40, 0.3), val(60, 0.4), val(80, 0.5)]
     (run / "log.jsonl").write_text("\n".join(json.dumps(x) for x in lines) + '\n{"kind": "va')  # a torn last line
     got = val_records(run, {"step": 60, "train_log": [val(10, 0.9)]})
@@ -617,5 +618,6 @@ def test_val_records_count_a_resumes_repeated_step_once_and_fall_back_in_order(t
     bare = tmp_path / "bare"
     bare.mkdir()
     assert val_records(bare, {"step": 60}, [origin / "log.jsonl"]) == [val(50, 0.7)]
+    assert val_records(run, {"step": 60}, [origin / "log.jsonl"])[-1] == val(60, 0.4)  # its own log first
     assert val_records(bare, {"step": 60, "train_log": [val(10, 0.9)]}) == [val(10, 0.9)]
     assert val_records(bare, {"step": 60}) == []
