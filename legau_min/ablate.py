@@ -408,8 +408,9 @@ def seed_bootstrap(arm: list[dict], base: list[dict], metric: str, group: str | 
     """[lo, mid, hi]: the 95 % interval of (arm - base) that also resamples the training seeds.
 
     arm, base: the per-seed sample arrays (samples.npz) of each arm. A resample first draws as many training
-    seeds as each arm has, with replacement (the same draw for both arms when they have the same number of seeds:
-    seed k of every arm sees the same batches), then instances within their category as `paired_bootstrap`
+    seeds as each arm has, with replacement (the same draw for both arms when they have the same seeds: seed k of
+    every arm sees the same batches; the arrays' "seed" key names it, and arrays without one pair by position),
+    then instances within their category as `paired_bootstrap`
     does; an instance's rate is its mean over the drawn seeds. This adds the spread between training runs, which
     pooling the seeds hides (three seeds of one recipe differ by about 2 points). mid is the observed difference.
     An arm with one seed gives [nan, nan, nan]: one run cannot show the spread between runs (its resamples would
@@ -427,7 +428,8 @@ def seed_bootstrap(arm: list[dict], base: list[dict], metric: str, group: str | 
     rng = np.random.default_rng(seed)
     na, nb = len(rates[0]), len(rates[1])
     draw_a = rng.integers(0, na, (resamples, na))
-    draw_b = draw_a if na == nb else rng.integers(0, nb, (resamples, nb))
+    same = na == nb and [s.get("seed") for s in arm] == [s.get("seed") for s in base]  # a study half-way: {0, 2}
+    draw_b = draw_a if same else rng.integers(0, nb, (resamples, nb))
     diff = rates[0][draw_a].mean(1) - rates[1][draw_b].mean(1)  # (resamples, instances)
     mid, boot = 0.0, np.zeros(resamples)
     for c in cats:
@@ -513,7 +515,7 @@ def summarise(study: dict, runs: Path) -> dict:
                                 "val_curve": [[e["step"], e["metrics"]["5deg2cm"]] for e in vals],
                                 "refine_s_per_crop": r.get("refine_s_per_crop")}  # fmt: skip
             with np.load(f / "samples.npz") as z:
-                samples[name].append({key: z[key] for key in z.files})
+                samples[name].append({"seed": k, **{key: z[key] for key in z.files}})  # seed: seed_bootstrap pairs
         if not per_seed:
             continue
         runs_ = list(per_seed.values())

@@ -92,6 +92,13 @@ def test_the_seed_bootstrap_adds_the_spread_between_training_runs():
     far = [_samples(b["rot_deg"] + 30.0, b["trans_cm"], inst, cat) for b in base[:1]]  # far worse, one seed
     p1 = paired_bootstrap(instance_rates(far, "10deg5cm"), instance_rates(base, "10deg5cm"))
     assert p1[2] < 0 and is_real(p1) and not is_real(p1, seed_bootstrap(far, base, "10deg5cm"))
+    # an arm compared with itself: seed k drawn for both arms, every resample's difference is 0; labelled as
+    # other seeds (a study half-way: seeds 0, 1 against 0, 2), the draws are independent and the interval opens
+    ids = [{**b, "seed": k} for b, k in zip(base[:2], (0, 1))]
+    assert seed_bootstrap(ids, ids, "10deg5cm") == [0.0, 0.0, 0.0]
+    other = [{**b, "seed": k} for b, k in zip(base[:2], (0, 2))]
+    lo3, mid3, hi3 = seed_bootstrap(ids, other, "10deg5cm")
+    assert mid3 == 0.0 and lo3 < 0 < hi3
 
 
 def test_a_degenerate_interval_is_never_real():
