@@ -206,7 +206,8 @@ def format_page(s: dict) -> str:
     pairs = [(n, v, w) for n, v, w in pairs if w is not None]
     if pairs:  # about equal training compute: a field step costs 2.1-2.6 no-field steps (step_cost.md)
         page += ("\nAt about equal training compute (a field step costs 2.1 to 2.6 no-field steps: step_cost.md, "
-                 "`bench-train --compare`; no_field at twice the steps trains for less time than full), val "
+                 "`bench-train --compare`, so no_field at twice the steps costs less compute than full; the time "
+                 "column above does not show it, since it depends on what ran beside each run), val "
                  "5deg2cm:\n\n| full, steps | full | no_field, twice the steps | no_field | no_field - full |\n"
                  "|---|---|---|---|---|\n")  # fmt: skip
         for n, v, w in pairs:
